@@ -3,7 +3,8 @@
 Prints the time of the NMF VAF curve (2-8 synergies, 10 starts) and of the synergy
 optimization (3 and 4 synergies, IPOPT with exact derivatives) on the reference's NCP
 inputs, then the full chain of the pipeline: nmsm's MTP on the sample subject (chapter 3's
-set-up) followed by NCP with 3 and 4 synergies on its activations and parameters. Each time
+set-up) followed by NCP with 3 and 4 synergies on its activations and parameters, with the
+reference's weights and as the best activation fit within the target moment errors. Each time
 is also given as a ratio to a reference measured in the same run: one evaluation of the
 muscle model's moments for all frames with NumPy, a fixed amount of work on this machine
 at this moment.
@@ -49,6 +50,12 @@ def main():
         print(f"chain: NCP on the MTP output, {n} synergies, 1 start: {t:.2f} s "
               f"({t / reference:,.0f} x reference), VAF {100 * result.vaf:.2f} %, RMSE "
               + " / ".join(f"{v:.2f}" for v in result.moment_rmse.values()) + " N m")
+    limits = ncp.CostTerms(moment_tracking=False, moment_rmse_limit=[4.6, 3.4, 4.9])
+    for n in (3, 4):
+        t, result = best_of(lambda: ncp.optimize_synergies(chain_data, n, restarts=1,
+                                                           costs=limits), 3)
+        print(f"chain: best VAF with moment RMSE <= 4.6 / 3.4 / 4.9 N m, {n} synergies: "
+              f"{t:.2f} s ({t / reference:,.0f} x reference), VAF {100 * result.vaf:.2f} %")
     print("targets (reference NCP, 3 synergies): VAF >= 97.4 %, RMSE <= 4.6 / 3.4 / 4.9 N m")
     print("reference pipeline (MATLAB fmincon, finite differences): wall time not published")
 

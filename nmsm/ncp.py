@@ -407,6 +407,12 @@ class CostTerms:
     ``activation_allowable_error`` and
     ``minimization_allowable_value`` in activation units (0-1). A disabled term is left
     out; the activation minimization acts on the muscles without data only.
+
+    ``moment_rmse_limit`` (N m; one value, one per coordinate, or None): a constraint, not
+    a cost - the joint-moment RMSE over the cycle of each coordinate must not exceed it.
+    With ``moment_tracking=False`` the problem becomes "the synergy activations closest to
+    the activation data (largest VAF when every muscle has data) whose moments are within
+    the limits" (the epsilon-constraint form of the trade-off the weighted terms make).
     """
 
     moment_tracking: bool = True
@@ -415,8 +421,17 @@ class CostTerms:
     activation_allowable_error: float = 0.05
     activation_minimization: bool = True
     minimization_allowable_value: float = 0.05
+    moment_rmse_limit: float | list | None = None
 
     def __post_init__(self):
+        limit = self.moment_rmse_limit
+        if limit is not None and np.size(limit) == 0:
+            self.moment_rmse_limit = None  # an empty list in a settings file: no limit
+        elif limit is not None:
+            value = np.atleast_1d(np.asarray(limit, float))
+            if value.ndim != 1 or not np.all(np.isfinite(value)) or not np.all(value > 0):
+                raise SettingsError(f"NCP cost: moment_rmse_limit must be positive N m, got {limit}")
+            self.moment_rmse_limit = (value.tolist() if value.size > 1 else float(value[0]))
         for key in ("moment_allowable_error", "activation_allowable_error",
                     "minimization_allowable_value"):
             value = np.atleast_1d(np.asarray(getattr(self, key), float))
@@ -519,6 +534,17 @@ def _cost_expression(A, data: NCPData, costs: CostTerms, forces, moments, ops):
     for value in terms.values():
         total = total + value
     return total, terms
+
+
+def _moment_rmse_limits(costs: CostTerms, data: NCPData):
+    """Per-coordinate moment RMSE limits (N m) of ``costs``, or None."""
+    if costs.moment_rmse_limit is None:
+        return None
+    limits = np.atleast_1d(np.asarray(costs.moment_rmse_limit, float))
+    if limits.size not in (1, len(data.coordinates)):
+        raise SettingsError(f"NCP cost: {limits.size} moment RMSE limits for "
+                            f"{len(data.coordinates)} coordinates ({', '.join(data.coordinates)})")
+    return np.broadcast_to(limits, (len(data.coordinates),)).astype(float)
 
 
 def _numpy_ops():
@@ -745,7 +771,15 @@ def optimize_synergies(data: NCPData, n_synergies: int = 3, n_nodes: int = 21,
     for g in layout.weight_slices:
         W = layout.weights(x, g, _ca_reshape)
         constraints.append(ca.sum2(W) - 1.0)
+    n_equal = sum(c.numel() for c in constraints)
+    limits = _moment_rmse_limits(costs, data)
+    if limits is not None:  # mean squared moment error / limit^2 <= 1 per coordinate
+        error = moments(forces(A_sym)) - data.inverse_dynamics_moments
+        for j, limit in enumerate(limits):
+            constraints.append(ca.sum1(error[:, j] ** 2) / (n * limit ** 2))
     g_expr = ca.vertcat(*constraints)
+    lbg = np.concatenate([np.zeros(n_equal), np.full(g_expr.numel() - n_equal, -np.inf)])
+    ubg = np.concatenate([np.zeros(n_equal), np.ones(g_expr.numel() - n_equal)])
     solver = ca.nlpsol("ncp", "ipopt", {"x": x, "f": total, "g": g_expr}, {
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
@@ -780,7 +814,7 @@ def optimize_synergies(data: NCPData, n_synergies: int = 3, n_nodes: int = 21,
     for r in progress(range(done, restarts), total=restarts, initial=done,
                       desc=f"NCP {n_synergies} synergies", disable=not show_progress or None):
         t_start = _time.perf_counter()
-        sol = solver(x0=starts[r], lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        sol = solver(x0=starts[r], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         status = stats["return_status"]
         cost = float(sol["f"])
@@ -797,8 +831,12 @@ def optimize_synergies(data: NCPData, n_synergies: int = 3, n_nodes: int = 21,
             checkpoint.save(arrays, {"signature": signature, "completed": r + 1,
                                      "history": history, "best_cost": best_cost})
     if best_x is None:
+        hint = ("" if limits is None else " - the moment RMSE limits "
+                + ", ".join(f"{c} {v:g} N m" for c, v in zip(data.coordinates, limits))
+                + " may be out of reach of this many synergies")
         raise SolverError("NCP: IPOPT did not converge from any start ("
-                          + "; ".join(f"start {h['start']}: {h['status']}" for h in history) + ")")
+                          + "; ".join(f"start {h['start']}: {h['status']}" for h in history)
+                          + ")" + hint)
     best_x = np.maximum(best_x, 0.0)
     result = _make_result(best_x, data, layout, basis, costs, pennation, history,
                           _time.perf_counter() - t0)
@@ -1261,6 +1299,8 @@ activation_tracking = true
 activation_allowable_error = 0.05
 activation_minimization = true         # muscles without data
 minimization_allowable_value = 0.05
+moment_rmse_limit = []                 # N m per coordinate, e.g. [4.6, 3.4, 4.9]: a constraint on each moment RMSE ([] = none);
+                                       # with moment_tracking = false: the activations closest to the data within these limits
 
 [synergy_groups]
 # group name = [muscles]; empty = one group per side (suffix _r -> RightLeg, _l -> LeftLeg, other -> Trunk)

@@ -8,7 +8,7 @@ import pytest
 
 from nmsm import ncp
 from nmsm.datasets import uf_subject_3
-from nmsm.errors import DataError, SettingsError
+from nmsm.errors import DataError, SettingsError, SolverError
 from nmsm.io import read_storage
 from nmsm.muscle import MuscleParameters
 from nmsm.runtime import Checkpoint
@@ -172,6 +172,43 @@ def test_muscle_without_data_is_recovered_through_the_moments():
     assert "activation_minimization" in result.metrics["cost_terms"]
 
 
+def test_moment_rmse_limits_give_the_best_activation_fit_within_them():
+    """Epsilon-constraint form: the weighted-sum optimum is feasible for limits equal to its
+    own moment RMSEs, so the constrained problem (activation tracking only) must fit the
+    activations at least as well, with every RMSE within its limit; tighter limits are met
+    exactly (active) at a lower VAF; unreachable limits raise SolverError naming them."""
+    names = [f"m{i}_r" for i in range(12)]
+    weights, nodes = known_synergies()
+    groups = {"RightLeg": names}
+    data, _ = synthetic_problem(names, {"RightLeg": weights}, {"RightLeg": nodes}, groups,
+                                noise=0.05)
+    weighted = ncp.optimize_synergies(data, 3, restarts=1)  # fewer synergies than the truth
+    own = [weighted.moment_rmse[c] for c in data.coordinates]
+    assert min(own) > 0.5  # a real trade-off: 3 synergies for 4
+    within = ncp.optimize_synergies(
+        data, 3, restarts=1, costs=ncp.CostTerms(moment_tracking=False, moment_rmse_limit=own))
+    assert within.vaf >= weighted.vaf - 1e-7
+    for c, limit in zip(data.coordinates, own):
+        assert within.moment_rmse[c] <= limit * (1 + 1e-6)
+    tight = [0.6 * v for v in own]
+    tighter = ncp.optimize_synergies(
+        data, 3, restarts=1, costs=ncp.CostTerms(moment_tracking=False, moment_rmse_limit=tight))
+    rmse = np.array([tighter.moment_rmse[c] for c in data.coordinates])
+    assert np.all(rmse <= np.array(tight) * (1 + 1e-6))
+    assert np.isclose(rmse, tight, rtol=1e-4).any()  # at least one limit is active
+    assert tighter.vaf < within.vaf
+    assert tighter.metrics["costs"]["moment_rmse_limit"] == pytest.approx(tight)
+    with pytest.raises(SolverError, match="q2 0.001 N m"):
+        ncp.optimize_synergies(data, 3, restarts=1, costs=ncp.CostTerms(
+            moment_tracking=False, moment_rmse_limit=0.001))
+    with pytest.raises(SettingsError, match="moment_rmse_limit"):
+        ncp.CostTerms(moment_rmse_limit=[1.0, -2.0, 1.0])
+    with pytest.raises(SettingsError, match="2 moment RMSE limits for 3 coordinates"):
+        ncp.optimize_synergies(data, 3, restarts=1,
+                               costs=ncp.CostTerms(moment_rmse_limit=[1.0, 2.0]))
+    assert ncp.CostTerms(moment_rmse_limit=[]).moment_rmse_limit is None  # settings: none
+
+
 def test_bilateral_symmetry_gives_equal_weights_on_both_sides():
     base = [f"m{i}" for i in range(8)]
     right, left = [b + "_r" for b in base], [b + "_l" for b in base]
@@ -295,6 +332,35 @@ def test_reference_parametrization_reproduces_the_reference_result(sample):
     assert result.activations.to_numpy().min() < 0
 
 
+def test_best_vaf_within_the_sample_targets(sample, chain):
+    """The sample targets (VAF >= 97.4 % with RMSE <= 4.6 / 3.4 / 4.9 N m) are one point of
+    the 3-synergy trade-off. The largest VAF any 3-synergy solution reaches with its moments
+    inside those limits, measured: 97.23 % on the reference's inputs, 97.22 % on our chain
+    (non-negative B-splines), 97.36 % with the reference's interpolating spline - so no
+    solution of this problem meets 97.4 % there. At the reference's own moment errors
+    (4.57 / 3.38 / 4.94 N m, its 97.36 %) our optimum has the reference's VAF."""
+    weights = read_storage(REF_NCP / "synergyWeights.sto")[sample.muscles].to_numpy()
+    commands = read_storage(REF_NCP / "gait_1_synergyCommands.sto").to_numpy()
+    reference = commands @ weights
+    ref_error = ncp.model_moments(reference, sample) - sample.inverse_dynamics_moments
+    ref_rmse = np.sqrt(np.mean(ref_error ** 2, axis=0)).tolist()
+    ref_vaf = ncp.variance_accounted_for(sample.activations.to_numpy(), reference)
+    at_ref = ncp.optimize_synergies(sample, 3, restarts=1, spline="interpolating",
+                                    costs=ncp.CostTerms(moment_tracking=False,
+                                                        moment_rmse_limit=ref_rmse))
+    assert at_ref.vaf >= ref_vaf - 1e-4
+    targets = [4.6, 3.4, 4.9]
+    limits = ncp.CostTerms(moment_tracking=False, moment_rmse_limit=targets)
+    for data, expected in ((sample, 0.9723), (chain[0], 0.9722)):
+        best = ncp.optimize_synergies(data, 3, restarts=1, costs=limits)
+        assert best.vaf == pytest.approx(expected, abs=3e-4)
+        for c, target in zip(data.coordinates, targets):
+            assert best.moment_rmse[c] <= target * (1 + 1e-6)
+        assert best.activations.to_numpy().min() >= -1e-9
+    four = ncp.optimize_synergies(chain[0], 4, restarts=1, costs=limits)
+    assert four.vaf > 0.985
+
+
 def test_run_settings_writes_the_results(tmp_path):
     root = uf_subject_3()
     settings = tmp_path / "ncp.toml"
@@ -309,6 +375,8 @@ nmf_counts = [2, 3, 4]
 nmf_restarts = 2
 restarts = 1
 results_directory = "out"
+[cost]
+moment_rmse_limit = [8.0, 8.0, 8.0]
 ''')
     from nmsm.settings import load_settings
 
@@ -317,6 +385,10 @@ results_directory = "out"
     curve = result.metrics["nmf_vaf"]["RightLeg"]
     assert result.n_synergies == min(int(c) for c, v in curve.items() if v > 0.95)
     assert result.metrics["untracked_muscles"] == ["vasmed_r"]
+    assert result.metrics["costs"]["moment_rmse_limit"] == [8.0, 8.0, 8.0]
+    assert max(result.moment_rmse.values()) <= 8.0 * (1 + 1e-6)
+    # without the limit the knee RMSE is 12.4 N m (2 synergies) / 8.2 N m (3): active
+    assert result.moment_rmse["knee_angle_r"] == pytest.approx(8.0, rel=1e-4)
     for name in ncp.NCPResult.FILES.values():
         assert (tmp_path / "out" / name).is_file()
     assert (tmp_path / "out" / "log.txt").is_file()
