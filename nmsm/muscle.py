@@ -41,7 +41,9 @@ activation and muscle-tendon length histories, by integrating the tendon-fibre f
 equilibrium implicitly; :func:`elastic_tendon_equilibrium` is its static equilibrium and
 :func:`elastic_tendon_fiber_velocity` the explicit ODE's fibre velocity. The
 DeGrooteFregly2016Muscle curves (``curves="degroote_fregly"``) let the tests compare them
-with OpenSim's elastic-tendon muscle. NumPy only (no CasADi forms).
+with OpenSim's elastic-tendon muscle. The integrator is NumPy only; the tendon curve
+:func:`tendon_force_length` and its inverse :func:`tendon_length_from_force` also accept
+CasADi expressions (used by :func:`nmsm.static_optimization.elastic_static_optimization`).
 
 Activation
 ----------
@@ -744,6 +746,8 @@ def tendon_force_length(normalized_tendon_length,
     :data:`PUBLISHED_TENDON_CURVE`."""
     c1, c2, c3 = constants
     k = _tendon_stiffness(strain_at_one_norm_force, constants)
+    if is_casadi(normalized_tendon_length):  # CasADi expression (exact derivatives)
+        return c1 * _ca().exp(k * (normalized_tendon_length - c2)) - c3
     x = np.asarray(normalized_tendon_length, dtype=float)
     with np.errstate(over="ignore"):
         return c1 * np.exp(k * (x - c2)) - c3
@@ -756,6 +760,8 @@ def tendon_length_from_force(normalized_tendon_force,
     :func:`tendon_force_length`."""
     c1, c2, c3 = constants
     k = _tendon_stiffness(strain_at_one_norm_force, constants)
+    if is_casadi(normalized_tendon_force):  # CasADi expression (exact derivatives)
+        return _ca().log((normalized_tendon_force + c3) / c1) / k + c2
     f = np.asarray(normalized_tendon_force, dtype=float)
     return np.log((f + c3) / c1) / k + c2
 

@@ -304,3 +304,241 @@ def read_osimx_parameters(path, generic: muscle.MuscleParameters) -> muscle.Musc
     if found == 0:
         raise DataError("no RCNLMuscle of the model's muscles found", path=path)
     return replace(generic, names=list(generic.names), **values)
+
+
+# ------------------------------------------------------------------ elastic tendons
+_IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclass
+class ElasticStaticOptimizationResult(StaticOptimizationResult):
+    """:class:`StaticOptimizationResult` of :func:`elastic_static_optimization` plus the
+    fibre states of the elastic-tendon muscles, arrays (frames, muscles):
+    ``normalized_fiber_length`` l_M / l_opt, ``fiber_velocity`` (m/s along the fibre,
+    negative = shortening), ``normalized_fiber_velocity`` v_M / (v_max l_opt),
+    ``tendon_force`` (N, = ``muscle_force``), and the solver's record: IPOPT
+    ``solver_status``, ``iterations``, ``solve_seconds`` (wall time of IPOPT), and
+    ``max_equilibrium_residual`` (N, largest tendon-fibre force imbalance)."""
+
+    normalized_fiber_length: np.ndarray
+    fiber_velocity: np.ndarray
+    normalized_fiber_velocity: np.ndarray
+    tendon_force: np.ndarray
+    solver_status: str
+    iterations: int
+    solve_seconds: float
+    max_equilibrium_residual: float
+
+    def save(self, folder) -> Path:
+        """Files of :meth:`StaticOptimizationResult.save` plus ``fiber_states.sto``
+        (``<muscle>_normalized_fiber_length`` and ``<muscle>_fiber_velocity`` in m/s)."""
+        import pandas as pd
+
+        from . import io
+
+        folder = super().save(folder)
+        table = pd.DataFrame(index=pd.Index(self.time, name="time"))
+        for j, name in enumerate(self.muscle_names):
+            table[f"{name}_normalized_fiber_length"] = self.normalized_fiber_length[:, j]
+            table[f"{name}_fiber_velocity"] = self.fiber_velocity[:, j]
+        io.write_storage(folder / "fiber_states.sto", table, name="fiber_states")
+        return folder
+
+
+def frame_difference_matrix(n_frames, time_step, periodic=True):
+    """Matrix D (n_frames, n_frames) of the derivative on uniformly spaced frames (1/s).
+
+    Periodic (``periodic=True``, a gait cycle whose last frame n-1 is the same instant as
+    the first one a period later, period = (n_frames - 1) ``time_step``): second-order
+    backward differences (BDF2) x'_k = (3 x_k - 4 x_{k-1} + x_{k-2}) / (2 dt) at every
+    frame on the cycle of n-1 instants, whose first instant takes the mean
+    (x_0 + x_{n-1}) / 2 wherever it is a *previous* value (frames 1 and 2); frames 0 and
+    n-1 both use the history x_{n-2}, x_{n-3}. So the first and the last frame enter
+    alike (equal when the data close over the cycle) and data that do not quite close
+    (measured cycles) still get a difference at every frame. Not periodic: the
+    second-order one-sided forward difference (-3 x_0 + 4 x_1 - x_2) / (2 dt) at frame 0,
+    the central difference at frame 1, BDF2 after. Both are exact for quadratic
+    polynomials (periodic: away from the wrap)."""
+    n = int(n_frames)
+    dt = float(time_step)
+    if n < 4 or dt <= 0:
+        raise DataError(f"the fibre-velocity differences need at least 4 uniformly spaced "
+                        f"frames (got {n} frames, step {dt} s)")
+    d = np.zeros((n, n))
+    for k in range(2, n):
+        d[k, [k, k - 1, k - 2]] = (3.0, -4.0, 1.0)
+    if periodic:
+        d[0, [0, n - 2, n - 3]] = (3.0, -4.0, 1.0)
+        d[1] = 0.0
+        d[1, [1, 0, n - 1, n - 2]] = (3.0, -2.0, -2.0, 1.0)
+        d[2, [0, n - 1]] = (0.5, 0.5)
+    else:
+        d[0, [0, 1, 2]] = (-3.0, 4.0, -1.0)
+        d[1, [0, 2]] = (-1.0, 1.0)
+    return d / (2.0 * dt)
+
+
+def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_velocity, moment_arms,
+                                inverse_dynamics_moments, params: muscle.MuscleParameters,
+                                coordinate_names=None, reserve_optimal_moment=0.01,
+                                periodic=True,
+                                tendon_strain=muscle.TENDON_STRAIN_AT_ONE_NORM_FORCE,
+                                tendon_constants=muscle.TENDON_CURVE,
+                                minimum_activation=muscle.MINIMUM_ACTIVATION,
+                                max_iterations=500, tolerance=1e-8, initial_guess=None,
+                                logger=None, verbose=False) -> ElasticStaticOptimizationResult:
+    """Static optimization with **elastic tendons**: one trajectory NLP over all frames.
+
+    Muscle model: that of :func:`nmsm.muscle.elastic_tendon_states` (MeyerFregly2016
+    curves, pennation angle held at its value at optimal length, De Groote-Fregly tendon
+    curve :func:`nmsm.muscle.tendon_force_length` with ``tendon_strain`` at F_max and
+    ``tendon_constants``, no fibre damping). Unknowns per frame k and muscle i: activation
+    a in [``minimum_activation``, 1], normalized tendon force F~ (the state), and one
+    reserve moment per coordinate. The state is the tendon force, not the fibre length,
+    because it stays O(1) and well scaled for any tendon stiffness: the fibre length
+    follows explicitly, l~_M = (l_MT - l_Ts f_T^{-1}(F~)) / (l_opt cos alpha_o), whereas
+    with the fibre length as state a stiff tendon turns tiny length errors into huge force
+    errors (and the rigid limit is singular). Fibre velocity along the tendon:
+    v_MT - l_Ts D l~_T with l~_T = f_T^{-1}(F~) and D the frame differences of
+    :func:`frame_difference_matrix` (periodic BDF2 when ``periodic``, uniform time
+    needed), so only the tendon's stretch rate is discretized and the rigid-tendon
+    velocity v_MT (``muscle_tendon_velocity``, m/s) enters exactly; v~ = v / (cos alpha_o
+    v_max l_opt).
+
+    Constraints: F~ = (a f_l(l~_M) f_v(v~) + f_p(l~_M)) cos alpha_o at every frame (units of
+    F_max) and sum_i r_ij F_max,i F~_i + reserve_j = M^ID_j (N m). Objective: sum over frames
+    of sum_i a_i^2 + sum_j (reserve_j / ``reserve_optimal_moment``)^2, the per-frame cost of
+    :func:`static_optimization` summed. Solved by IPOPT (MUMPS, exact Hessian from CasADi),
+    started from the rigid-tendon :func:`static_optimization` (activations, reserves, its
+    tendon forces) unless ``initial_guess`` (activation, normalized tendon force) is given.
+    Raises :class:`SolverError` with IPOPT's status when it fails; ``logger`` gets the
+    status, iterations and time.
+    """
+    import time as _time
+
+    import casadi as ca
+
+    t = np.asarray(time, float).ravel()
+    lmt = np.atleast_2d(np.asarray(muscle_tendon_length, float))
+    vmt = np.atleast_2d(np.asarray(muscle_tendon_velocity, float))
+    arms = np.asarray(moment_arms, float)
+    target = np.atleast_2d(np.asarray(inverse_dynamics_moments, float))
+    names = list(params.names)
+    n_frames, n_muscles = lmt.shape
+    if n_muscles != len(names):
+        raise DataError(f"geometry has {n_muscles} muscles, parameters {len(names)}")
+    if (vmt.shape != lmt.shape or arms.ndim != 3 or arms.shape[:2] != lmt.shape
+            or t.shape != (n_frames,) or target.shape != (n_frames, arms.shape[2])):
+        raise DataError(f"shapes disagree: time {t.shape}, lengths {lmt.shape}, velocities "
+                        f"{vmt.shape}, moment arms {arms.shape}, moments {target.shape} (need "
+                        "frames; frames x muscles; frames x muscles x coordinates; frames x "
+                        "coordinates)")
+    n_coords = arms.shape[2]
+    coords = list(coordinate_names) if coordinate_names is not None else [
+        f"coordinate_{j}" for j in range(n_coords)]
+    if len(coords) != n_coords:
+        raise DataError(f"{len(coords)} coordinate names for {n_coords} coordinates")
+    for label, values in (("muscle-tendon length", lmt), ("muscle-tendon velocity", vmt),
+                          ("moment arm", arms)):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            where = np.argwhere(bad)[0]
+            raise DataError(f"{label} is not finite at frame {where[0]}, muscle "
+                            f"'{names[where[1]]}'")
+    if not np.isfinite(target).all():
+        f, j = np.argwhere(~np.isfinite(target))[0]
+        raise DataError(f"inverse-dynamics moment is not finite at frame {f}, coordinate "
+                        f"'{coords[j]}'")
+    steps = np.diff(t)
+    if n_frames < 4 or np.any(steps <= 0) or not np.allclose(steps, steps[0], rtol=1e-6,
+                                                               atol=1e-12):
+        raise DataError("elastic static optimization needs at least 4 uniformly spaced, "
+                        "increasing times")
+    if not 0.0 <= minimum_activation < 1.0:
+        raise DataError(f"minimum_activation must be in [0, 1), got {minimum_activation}")
+    c3 = float(tendon_constants[2])
+    fmax = np.asarray(params.max_isometric_force, float)
+    lopt = np.asarray(params.optimal_fiber_length, float)
+    lts = np.asarray(params.tendon_slack_length, float)
+    cos_alpha = np.cos(np.asarray(params.pennation_angle_at_optimal, float))
+    vmax = np.asarray(params.max_contraction_velocity, float)
+    short = lmt <= lts[None, :]
+    if short.any():
+        f, j = np.argwhere(short)[0]
+        raise DataError(f"muscle '{names[j]}', frame {f}: muscle-tendon length "
+                        f"{lmt[f, j]:.4g} m is not longer than its tendon slack length "
+                        f"({lts[j]:.4g} m)")
+    r_opt = np.broadcast_to(np.asarray(reserve_optimal_moment, float), (n_coords,))
+    if np.any(r_opt <= 0):
+        raise DataError("reserve_optimal_moment must be > 0")
+    force_bounds = (-0.5 * c3, 5.0)
+
+    # --- initial guess: rigid-tendon static optimization
+    if initial_guess is None:
+        rigid = static_optimization(t, lmt, vmt, arms, target, params, coords, r_opt,
+                                    activation_bounds=(minimum_activation, 1.0))
+        a0 = rigid.activation
+        f0 = np.clip(rigid.muscle_force / fmax, force_bounds[0] + 0.05, force_bounds[1] - 0.5)
+        r0 = rigid.reserve_moment
+    else:
+        a0, f0 = (np.broadcast_to(np.asarray(v, float), lmt.shape) for v in initial_guess)
+        a0 = np.clip(a0, minimum_activation, 1.0)
+        f0 = np.clip(f0, force_bounds[0] + 0.05, force_bounds[1] - 0.5)
+        r0 = target - muscle.muscle_moments(f0 * fmax, arms)
+
+    # --- the NLP (matrices frames x muscles; CasADi SX for an exact sparse Hessian)
+    tile = lambda p: ca.DM(np.broadcast_to(p, lmt.shape))  # noqa: E731
+    act = ca.SX.sym("activation", n_frames, n_muscles)
+    force = ca.SX.sym("normalized_tendon_force", n_frames, n_muscles)
+    reserve = ca.SX.sym("reserve", n_frames, n_coords)
+    diff = ca.DM(frame_difference_matrix(n_frames, steps[0], periodic))
+    diff = ca.DM(ca.sparsify(diff))
+    tendon = muscle.tendon_length_from_force(force, tendon_strain, tendon_constants)
+    lm = (ca.DM(lmt) - tile(lts) * tendon) / tile(lopt * cos_alpha)
+    v_along = ca.DM(vmt) - tile(lts) * ca.mtimes(diff, tendon)
+    vm = v_along / tile(cos_alpha * vmax * lopt)
+    fiber = act * muscle.active_force_length(lm) * muscle.force_velocity(vm) \
+        + muscle.passive_force_length(lm)
+    equilibrium = force - fiber * tile(cos_alpha)
+    moments = ca.horzcat(*[ca.sum2(force * ca.DM(arms[:, :, j] * fmax[None, :]))
+                           for j in range(n_coords)])
+    moment_gap = moments + reserve - ca.DM(target)
+    objective = ca.sumsqr(act) + ca.sumsqr(reserve / ca.DM(np.broadcast_to(r_opt, target.shape)))
+    x = ca.vertcat(ca.vec(act), ca.vec(force), ca.vec(reserve))
+    g = ca.vertcat(ca.vec(equilibrium), ca.vec(moment_gap))
+    solver = ca.nlpsol("elastic_so", "ipopt", {"x": x, "f": objective, "g": g}, {
+        "ipopt.linear_solver": "mumps", "ipopt.print_level": 5 if verbose else 0,
+        "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": int(max_iterations),
+        "ipopt.tol": float(tolerance), "ipopt.constr_viol_tol": 1e-9})
+    vec = lambda v: np.asarray(v, float).reshape(-1, order="F")  # noqa: E731
+    nm = n_frames * n_muscles
+    lbx = np.concatenate([np.full(nm, minimum_activation), np.full(nm, force_bounds[0]),
+                          np.full(n_frames * n_coords, -np.inf)])
+    ubx = np.concatenate([np.ones(nm), np.full(nm, force_bounds[1]),
+                          np.full(n_frames * n_coords, np.inf)])
+    start = _time.perf_counter()
+    sol = solver(x0=np.concatenate([vec(a0), vec(f0), vec(r0)]), lbx=lbx, ubx=ubx,
+                 lbg=0.0, ubg=0.0)
+    seconds = _time.perf_counter() - start
+    stats = solver.stats()
+    status, iterations = stats["return_status"], int(stats["iter_count"])
+    if logger is not None:
+        logger.info("elastic static optimization: IPOPT %s after %d iterations, %.1f s, "
+                    "%d unknowns", status, iterations, seconds, x.numel())
+    if status not in _IPOPT_SUCCESS:
+        raise SolverError(f"elastic static optimization: IPOPT stopped with status "
+                          f"'{status}' after {iterations} iterations")
+    xs = np.asarray(sol["x"]).ravel()
+    unpack = lambda v, cols: v.reshape(cols, n_frames).T  # noqa: E731
+    activation = unpack(xs[:nm], n_muscles)
+    f_norm = unpack(xs[nm:2 * nm], n_muscles)
+    reserves = unpack(xs[2 * nm:], n_coords)
+    states = ca.Function("states", [x], [lm, vm, equilibrium])
+    lm_v, vm_v, residual = (np.asarray(v, float) for v in states(xs))
+    tendon_force = f_norm * fmax
+    return ElasticStaticOptimizationResult(
+        t, names, coords, activation, reserves, muscle.muscle_moments(tendon_force, arms),
+        target, tendon_force, normalized_fiber_length=lm_v,
+        fiber_velocity=vm_v * vmax * lopt, normalized_fiber_velocity=vm_v,
+        tendon_force=tendon_force, solver_status=status, iterations=iterations,
+        solve_seconds=seconds, max_equilibrium_residual=float(np.abs(residual * fmax).max()))

@@ -5,7 +5,7 @@ import pytest
 from nmsm import io, muscle
 from nmsm import static_optimization as so
 from nmsm.datasets import uf_subject_3
-from nmsm.errors import DataError
+from nmsm.errors import DataError, SolverError
 
 ROOT = uf_subject_3()
 MA = ROOT / "preprocessed" / "MAData" / "gait_1"
@@ -158,3 +158,177 @@ def test_frame_where_the_newton_method_used_to_cycle_matches_qpoases():
     assert np.abs(x[n:] - reserve[0]).max() < 1e-9
     # the moments are reproduced by muscles + reserves
     assert np.abs(a_map[0] @ x[:n] + x[n:] - target[0]).max() < 1e-9
+
+
+# ------------------------------------------------------------------ elastic tendons
+def _elastic_problem(n_muscles, n_frames=101, period=1.1):
+    """A periodic synthetic cycle: muscles with long compliant tendons (soleus-like first
+    muscle) to ones with short tendons, smooth periodic lengths (analytic velocities),
+    activations and moment arms about two coordinates."""
+    t = np.linspace(0.0, period, n_frames)
+    w = 2 * np.pi / period
+    fmax = np.array([3000.0, 1500.0, 2200.0, 1200.0])[:n_muscles]
+    lopt = np.array([0.05, 0.09, 0.07, 0.11])[:n_muscles]
+    lts = np.array([0.25, 0.12, 0.20, 0.08])[:n_muscles]
+    alpha = np.array([0.4, 0.1, 0.25, 0.05])[:n_muscles]
+    p = muscle.MuscleParameters([f"m{i}" for i in range(n_muscles)], fmax, lopt, lts, alpha)
+    phase = 1.3 * np.arange(n_muscles)[None, :]
+    lmt = lts * 1.01 + lopt * np.cos(alpha) * (1.0 + 0.08 * np.sin(w * t[:, None] + phase))
+    vmt = lopt * np.cos(alpha) * 0.08 * w * np.cos(w * t[:, None] + phase)
+    act = (0.25 + 0.15 * np.sin(w * t[:, None] + 0.7 + 2.1 * phase)
+           + 0.05 * np.cos(2 * w * t[:, None] + phase))
+    base = np.array([[0.04, 0.01], [-0.03, 0.02], [0.02, -0.04], [-0.01, -0.03]])[:n_muscles]
+    arms = base[None] * (1 + 0.2 * np.sin(w * t[:, None, None] + np.arange(2)[None, None, :]))
+    return t, p, lmt, vmt, act, arms
+
+
+def _measured(t, p, lmt, vmt, act, arms):
+    """'Measured' moments of known activations: NumPy elastic-tendon integrator (20
+    substeps per frame, periodic) -> tendon forces -> moments."""
+    states = muscle.elastic_tendon_states(t, act, lmt, p, muscle_tendon_velocity=vmt,
+                                          substeps=20)
+    return states, muscle.muscle_moments(states.tendon_force, arms)
+
+
+@pytest.fixture(scope="module")
+def unique_case():
+    t, p, lmt, vmt, act, arms = _elastic_problem(2)
+    states, moments = _measured(t, p, lmt, vmt, act, arms)
+    res = so.elastic_static_optimization(t, lmt, vmt, arms, moments, p)
+    return t, p, lmt, vmt, act, arms, states, moments, res
+
+
+def test_frame_differences_are_exact_for_periodic_and_quadratic_data():
+    n, dt = 41, 0.025
+    t = dt * np.arange(n)
+    w = 2 * np.pi / (t[-1] - t[0])
+    d = so.frame_difference_matrix(n, dt, periodic=True)
+    assert d @ np.ones(n) == pytest.approx(np.zeros(n), abs=1e-12)
+    # BDF2 of a sine: error (dt w)^2 / 3 relative, at every frame including the wrap
+    err = d @ np.sin(w * t) - w * np.cos(w * t)
+    assert np.abs(err).max() == pytest.approx(w * (w * dt) ** 2 / 3, rel=0.05)
+    d = so.frame_difference_matrix(n, dt, periodic=False)
+    assert d @ (t ** 2 - 3 * t) == pytest.approx(2 * t - 3, abs=1e-10)
+
+
+def test_elastic_so_recovers_known_activations_and_forces(unique_case):
+    t, p, lmt, vmt, act, arms, states, moments, res = unique_case
+    assert res.solver_status == "Solve_Succeeded"
+    # moments within 1e-3 N m, by the muscles (reserves ~0)
+    assert np.abs(res.muscle_moment - moments).max() < 1e-3
+    assert np.abs(res.reserve_moment).max() < 1e-3
+    assert res.max_equilibrium_residual < 1e-6
+    # two independent muscles, two coordinates: the moments fix the tendon forces ...
+    assert np.abs(res.tendon_force - states.tendon_force).max() < 1e-2
+    assert np.abs(res.normalized_fiber_length - states.normalized_fiber_length).max() < 1e-6
+    # ... and the equilibrium the activations. Oracle for the NLP's own equations: the
+    # integrator's states with the NLP's fibre velocity (frame BDF2 of the tendon stretch)
+    d = so.frame_difference_matrix(len(t), t[1] - t[0])
+    tendon = states.tendon_length / p.tendon_slack_length
+    v_norm = (vmt - p.tendon_slack_length * (d @ tendon)) / (
+        np.cos(p.pennation_angle_at_optimal) * p.max_contraction_velocity * p.optimal_fiber_length)
+    lm = states.normalized_fiber_length
+    oracle = ((states.tendon_force / p.max_isometric_force / np.cos(p.pennation_angle_at_optimal)
+               - muscle.passive_force_length(lm))
+              / (muscle.active_force_length(lm) * muscle.force_velocity(v_norm)))
+    assert np.abs(res.activation - oracle).max() < 1e-6
+    # against the true activations the difference is the frame scheme's discretization:
+    # 1.5e-4 at 101 frames (second order: 6.0e-4 at 51 frames, 4.0e-5 at 201)
+    assert np.abs(res.activation - act).max() < 5e-4
+
+
+def test_elastic_so_with_more_muscles_than_coordinates_reproduces_the_moments():
+    t, p, lmt, vmt, act, arms = _elastic_problem(4)
+    states, moments = _measured(t, p, lmt, vmt, act, arms)
+    res = so.elastic_static_optimization(t, lmt, vmt, arms, moments, p, coordinate_names=["q1", "q2"])
+    assert np.abs(res.muscle_moment - moments).max() < 1e-3
+    assert np.abs(res.reserve_moment).max() < 1e-3
+    assert np.all((res.activation >= muscle.MINIMUM_ACTIVATION - 1e-9) & (res.activation <= 1 + 1e-9))
+    # the least-squares activations are cheaper than the ones that made the moments
+    assert np.sum(res.activation ** 2) < np.sum(np.clip(act, 0.01, 1) ** 2)
+    # periodic: first and last frame (the same instant) agree
+    assert np.abs(res.activation[0] - res.activation[-1]).max() < 1e-6
+    assert list(res.table().columns[-2:]) == ["q1_reserve", "q2_reserve"]
+
+
+def test_elastic_so_states_agree_with_the_integrator_on_its_activations(unique_case):
+    t, p, lmt, vmt, _, arms, _, _, res = unique_case
+    # the NumPy integrator (BDF2 on the fibre length, 20 substeps) on the NLP's activations
+    again = muscle.elastic_tendon_states(t, res.activation, lmt, p, muscle_tendon_velocity=vmt,
+                                         substeps=20)
+    # the NLP's frame scheme is second order in the frame step: at 101 frames its states
+    # are 5.8e-5 (fibre length) and 0.36 N (tendon force, peak 1250 N) from the finely
+    # integrated ones; at 51 frames four times that
+    assert np.abs(again.normalized_fiber_length - res.normalized_fiber_length).max() < 2e-4
+    assert np.abs(again.tendon_force - res.tendon_force).max() < 1.0
+    assert np.abs(again.fiber_velocity - res.fiber_velocity).max() < 1e-3
+    coarse = _elastic_problem(2, n_frames=51)
+    c_states, c_moments = _measured(*coarse)
+    t51, p51, lmt51, vmt51, _, arms51 = coarse
+    c_res = so.elastic_static_optimization(t51, lmt51, vmt51, arms51, c_moments, p51)
+    c_again = muscle.elastic_tendon_states(t51, c_res.activation, lmt51, p51,
+                                           muscle_tendon_velocity=vmt51, substeps=40)
+    ratio = (np.abs(c_again.tendon_force - c_res.tendon_force).max()
+             / np.abs(again.tendon_force - res.tendon_force).max())
+    assert 3.0 < ratio < 5.0
+
+
+def test_stiff_tendon_elastic_so_equals_rigid_so(cycle):
+    lengths, speeds, arms, moments, generic = cycle
+    calibrated = so.read_osimx_parameters(OSIMX, generic)
+    t = lengths.index.to_numpy()
+    t = np.linspace(t[0], t[-1], len(t))  # the file's times, rounded to uniform steps
+    rigid = so.static_optimization(t, lengths.to_numpy(), speeds, arms, moments, calibrated,
+                                   COORDS, activation_bounds=(muscle.MINIMUM_ACTIVATION, 1.0))
+    stiff = so.elastic_static_optimization(t, lengths.to_numpy(), speeds, arms, moments,
+                                           calibrated, COORDS, tendon_strain=1e-6)
+    # strain 1e-6 at F_max: the tendon stretches ~1e-6 l_Ts, the fibres move by ~1e-5
+    # l_opt; measured 2.5e-6 in activation and 8e-3 N in force (both grow linearly with
+    # the strain: 2.5e-4 and 0.73 N at 1e-4)
+    assert np.abs(stiff.activation - rigid.activation).max() < 1e-5
+    assert np.abs(stiff.muscle_force - rigid.muscle_force).max() < 0.02
+    assert np.abs(stiff.moment_error).max() < 1e-3
+    # the compliant tendon (4.9 %) needs other activations for the same moments
+    compliant = so.elastic_static_optimization(t, lengths.to_numpy(), speeds, arms, moments,
+                                               calibrated, COORDS)
+    assert np.abs(compliant.moment_error).max() < 1e-3
+    assert np.abs(compliant.activation - rigid.activation).max() > 0.01
+
+
+def test_elastic_so_bad_input(unique_case, tmp_path):
+    t, p, lmt, vmt, act, arms, states, moments, res = unique_case
+    bad = lmt.copy()
+    bad[7, 1] = np.nan
+    with pytest.raises(DataError, match=r"frame 7, muscle 'm1'"):
+        so.elastic_static_optimization(t, bad, vmt, arms, moments, p)
+    with pytest.raises(DataError, match="shapes disagree"):
+        so.elastic_static_optimization(t, lmt, vmt[:-1], arms, moments, p)
+    uneven = t.copy()
+    uneven[5] += 1e-3
+    with pytest.raises(DataError, match="uniformly spaced"):
+        so.elastic_static_optimization(uneven, lmt, vmt, arms, moments, p)
+    short = lmt.copy()
+    short[3, 0] = 0.9 * p.tendon_slack_length[0]
+    with pytest.raises(DataError, match="'m0', frame 3"):
+        so.elastic_static_optimization(t, short, vmt, arms, moments, p)
+    with pytest.raises(SolverError, match="Maximum_Iterations_Exceeded"):
+        so.elastic_static_optimization(t, lmt, vmt, arms, moments, p, max_iterations=1)
+    folder = res.save(tmp_path / "eso")
+    states_file = io.read_storage(folder / "fiber_states.sto")
+    assert states_file["m0_normalized_fiber_length"].to_numpy() == pytest.approx(
+        res.normalized_fiber_length[:, 0], rel=1e-7)
+
+
+def test_casadi_tendon_curve_matches_numpy():
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    lengths = np.array([0.995, 1.0, 1.02, 1.049])
+    f = ca.Function("f", [x], [muscle.tendon_force_length(x)])
+    assert np.asarray(f(lengths.reshape(-1, 1).T)).ravel() == pytest.approx(
+        muscle.tendon_force_length(lengths), rel=1e-14)
+    assert muscle.tendon_force_length(1.049) == pytest.approx(1.0, rel=1e-12)
+    y = ca.Function("y", [x], [muscle.tendon_length_from_force(x, 0.03)])
+    forces = np.array([-0.1, 0.0, 0.5, 1.0])
+    assert np.asarray(y(forces.reshape(1, -1))).ravel() == pytest.approx(
+        muscle.tendon_length_from_force(forces, 0.03), rel=1e-14)
