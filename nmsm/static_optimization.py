@@ -316,7 +316,9 @@ class ElasticStaticOptimizationResult(StaticOptimizationResult):
     fibre states of the elastic-tendon muscles, arrays (frames, muscles):
     ``normalized_fiber_length`` l_M / l_opt, ``fiber_velocity`` (m/s along the fibre,
     negative = shortening), ``normalized_fiber_velocity`` v_M / (v_max l_opt),
-    ``tendon_force`` (N, = ``muscle_force``), and the solver's record: IPOPT
+    ``tendon_force`` (N, = ``muscle_force``), ``fiber_states`` (the same and the other
+    fibre and tendon states as :class:`nmsm.muscle.ElasticTendonStates`, e.g. for
+    :func:`nmsm.metabolics.fiber_and_tendon_work`), and the solver's record: IPOPT
     ``solver_status``, ``iterations``, ``solve_seconds`` (wall time of IPOPT), and
     ``max_equilibrium_residual`` (N, largest tendon-fibre force imbalance)."""
 
@@ -328,6 +330,7 @@ class ElasticStaticOptimizationResult(StaticOptimizationResult):
     iterations: int
     solve_seconds: float
     max_equilibrium_residual: float
+    fiber_states: muscle.ElasticTendonStates  #: every fibre and tendon state (energy models)
 
     def save(self, folder) -> Path:
         """Files of :meth:`StaticOptimizationResult.save` plus ``fiber_states.sto``
@@ -384,8 +387,7 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
                                 periodic=True,
                                 tendon_strain=muscle.TENDON_STRAIN_AT_ONE_NORM_FORCE,
                                 tendon_constants=muscle.TENDON_CURVE,
-                                minimum_activation=muscle.MINIMUM_ACTIVATION,
-                                max_iterations=500, tolerance=1e-8, initial_guess=None,
+                                minimum_activation=0.0, max_iterations=500, tolerance=1e-8, initial_guess=None,
                                 logger=None, verbose=False) -> ElasticStaticOptimizationResult:
     """Static optimization with **elastic tendons**: one trajectory NLP over all frames.
 
@@ -393,7 +395,9 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
     curves, pennation angle held at its value at optimal length, De Groote-Fregly tendon
     curve :func:`nmsm.muscle.tendon_force_length` with ``tendon_strain`` at F_max and
     ``tendon_constants``, no fibre damping). Unknowns per frame k and muscle i: activation
-    a in [``minimum_activation``, 1], normalized tendon force F~ (the state), and one
+    a in [``minimum_activation``, 1] (default 0, the bounds of :func:`static_optimization`;
+    a = 0 is well posed here because the force-velocity curve is never inverted, unlike
+    the integrator's explicit ODE), normalized tendon force F~ (the state), and one
     reserve moment per coordinate. The state is the tendon force, not the fibre length,
     because it stays O(1) and well scaled for any tendon stiffness: the fibre length
     follows explicitly, l~_M = (l_MT - l_Ts f_T^{-1}(F~)) / (l_opt cos alpha_o), whereas
@@ -509,7 +513,8 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
     solver = ca.nlpsol("elastic_so", "ipopt", {"x": x, "f": objective, "g": g}, {
         "ipopt.linear_solver": "mumps", "ipopt.print_level": 5 if verbose else 0,
         "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": int(max_iterations),
-        "ipopt.tol": float(tolerance), "ipopt.constr_viol_tol": 1e-9})
+        "ipopt.tol": float(tolerance), "ipopt.constr_viol_tol": 1e-9,
+        "ipopt.mu_strategy": "adaptive"})
     vec = lambda v: np.asarray(v, float).reshape(-1, order="F")  # noqa: E731
     nm = n_frames * n_muscles
     lbx = np.concatenate([np.full(nm, minimum_activation), np.full(nm, force_bounds[0]),
@@ -533,12 +538,30 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
     activation = unpack(xs[:nm], n_muscles)
     f_norm = unpack(xs[nm:2 * nm], n_muscles)
     reserves = unpack(xs[2 * nm:], n_coords)
-    states = ca.Function("states", [x], [lm, vm, equilibrium])
-    lm_v, vm_v, residual = (np.asarray(v, float) for v in states(xs))
+    # the fibre states, from the solution with the same formulas in NumPy
+    tendon_norm = muscle.tendon_length_from_force(f_norm, tendon_strain, tendon_constants)
+    tendon_velocity = lts * (frame_difference_matrix(n_frames, steps[0], periodic) @ tendon_norm)
+    lm_v = (lmt - lts * tendon_norm) / (lopt * cos_alpha)
+    vm_v = (vmt - tendon_velocity) / (cos_alpha * vmax * lopt)
+    f_l = muscle.active_force_length(lm_v)
+    f_v = muscle.force_velocity(vm_v)
+    f_p = muscle.passive_force_length(lm_v)
+    residual = fmax * np.abs(f_norm - (activation * f_l * f_v + f_p) * cos_alpha)
     tendon_force = f_norm * fmax
+    fibres = muscle.ElasticTendonStates(
+        time=t, names=names, activation=activation, fiber_length=lm_v * lopt,
+        normalized_fiber_length=lm_v, fiber_velocity=vm_v * vmax * lopt,
+        normalized_fiber_velocity=vm_v,
+        pennation_angle=np.broadcast_to(np.arccos(cos_alpha), lmt.shape).copy(),
+        tendon_length=lts * tendon_norm, tendon_velocity=tendon_velocity,
+        tendon_force=tendon_force, active_fiber_force=fmax * activation * f_l * f_v,
+        passive_fiber_force=fmax * f_p, active_force_length_multiplier=f_l,
+        force_velocity_multiplier=f_v, max_residual=float(residual.max()),
+        periodicity_gap=np.abs(lm_v[-1] - lm_v[0]) * lopt)
     return ElasticStaticOptimizationResult(
         t, names, coords, activation, reserves, muscle.muscle_moments(tendon_force, arms),
         target, tendon_force, normalized_fiber_length=lm_v,
-        fiber_velocity=vm_v * vmax * lopt, normalized_fiber_velocity=vm_v,
+        fiber_velocity=fibres.fiber_velocity, normalized_fiber_velocity=vm_v,
         tendon_force=tendon_force, solver_status=status, iterations=iterations,
-        solve_seconds=seconds, max_equilibrium_residual=float(np.abs(residual * fmax).max()))
+        solve_seconds=seconds, max_equilibrium_residual=fibres.max_residual,
+        fiber_states=fibres)

@@ -243,7 +243,16 @@ def test_elastic_so_with_more_muscles_than_coordinates_reproduces_the_moments():
     res = so.elastic_static_optimization(t, lmt, vmt, arms, moments, p, coordinate_names=["q1", "q2"])
     assert np.abs(res.muscle_moment - moments).max() < 1e-3
     assert np.abs(res.reserve_moment).max() < 1e-3
-    assert np.all((res.activation >= muscle.MINIMUM_ACTIVATION - 1e-9) & (res.activation <= 1 + 1e-9))
+    assert np.all((res.activation >= -1e-9) & (res.activation <= 1 + 1e-9))
+    assert (res.activation < 1e-3).any()  # some muscles switch off (bounds as the rigid SO)
+    fib = res.fiber_states
+    assert fib.tendon_force == pytest.approx(p.max_isometric_force * muscle.tendon_force_length(
+        fib.tendon_length / p.tendon_slack_length), rel=1e-9, abs=1e-9)
+    fibre_force = (fib.active_fiber_force + fib.passive_fiber_force) * np.cos(fib.pennation_angle)
+    assert np.abs(fibre_force - fib.tendon_force).max() < 1e-6
+    floor = so.elastic_static_optimization(t, lmt, vmt, arms, moments, p, minimum_activation=0.01)
+    assert floor.activation.min() >= 0.01 - 1e-9
+    assert np.abs(floor.moment_error).max() < 1e-3
     # the least-squares activations are cheaper than the ones that made the moments
     assert np.sum(res.activation ** 2) < np.sum(np.clip(act, 0.01, 1) ** 2)
     # periodic: first and last frame (the same instant) agree
@@ -279,7 +288,7 @@ def test_stiff_tendon_elastic_so_equals_rigid_so(cycle):
     t = lengths.index.to_numpy()
     t = np.linspace(t[0], t[-1], len(t))  # the file's times, rounded to uniform steps
     rigid = so.static_optimization(t, lengths.to_numpy(), speeds, arms, moments, calibrated,
-                                   COORDS, activation_bounds=(muscle.MINIMUM_ACTIVATION, 1.0))
+                                   COORDS)
     stiff = so.elastic_static_optimization(t, lengths.to_numpy(), speeds, arms, moments,
                                            calibrated, COORDS, tendon_strain=1e-6)
     # strain 1e-6 at F_max: the tendon stretches ~1e-6 l_Ts, the fibres move by ~1e-5
