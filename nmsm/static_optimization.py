@@ -24,6 +24,13 @@ of λ whose Newton steps identify the active bounds in a few iterations.
 :func:`solve_with_qpoases` solves the same problems with a generic QP solver (qpOASES
 through CasADi) for comparison. (SciPy's SLSQP was tried first: with reserve weights of
 1e4 its line search stalls on infeasible frames.)
+
+With **elastic tendons** (:func:`elastic_static_optimization`) the fibre length carries the
+loading history, so the frames are coupled: one nonlinear program over the whole trial
+(activations, normalized tendon forces as the state, reserves; the tendon-fibre force
+balance of :func:`nmsm.muscle.elastic_tendon_states` at every frame, fibre velocity from
+periodic second-order backward differences of the tendon stretch), solved by IPOPT with
+exact derivatives from CasADi.
 """
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""nmsm.static_optimization: analytical QPs, the sample cycle, and qpOASES on the same problems."""
+"""nmsm.static_optimization: analytical QPs, the sample cycle, and qpOASES on the same problems;
+elastic-tendon static optimization against the NumPy elastic-tendon integrator and the rigid SO."""
 import numpy as np
 import pytest
 
