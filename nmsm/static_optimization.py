@@ -497,7 +497,9 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
         f0 = np.clip(f0, force_bounds[0] + 0.05, force_bounds[1] - 0.5)
         r0 = target - muscle.muscle_moments(f0 * fmax, arms)
 
-    # --- the NLP (matrices frames x muscles; CasADi SX for an exact sparse Hessian)
+    # --- the NLP (matrices frames x muscles; CasADi SX for an exact sparse Hessian: on the
+    # whole leg (~9000 unknowns) building it takes ~5 s, IPOPT then ~60 ms per iteration;
+    # MX builds in 0.1 s but iterates twice as slowly)
     tile = lambda p: ca.DM(np.broadcast_to(p, lmt.shape))  # noqa: E731
     act = ca.SX.sym("activation", n_frames, n_muscles)
     force = ca.SX.sym("normalized_tendon_force", n_frames, n_muscles)

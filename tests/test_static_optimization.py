@@ -1,5 +1,7 @@
 """nmsm.static_optimization: analytical QPs, the sample cycle, and qpOASES on the same problems;
 elastic-tendon static optimization against the NumPy elastic-tendon integrator and the rigid SO."""
+import logging
+
 import numpy as np
 import pytest
 
@@ -236,6 +238,10 @@ def test_elastic_so_recovers_known_activations_and_forces(unique_case):
     # against the true activations the difference is the frame scheme's discretization:
     # 1.5e-4 at 101 frames (second order: 6.0e-4 at 51 frames, 4.0e-5 at 201)
     assert np.abs(res.activation - act).max() < 5e-4
+    # not periodic (one-sided second-order differences at the start): the same to 2e-4
+    open_cycle = so.elastic_static_optimization(t, lmt, vmt, arms, moments, p, periodic=False)
+    assert np.abs(open_cycle.muscle_moment - moments).max() < 1e-3
+    assert np.abs(open_cycle.activation - act).max() < 5e-4
 
 
 def test_elastic_so_with_more_muscles_than_coordinates_reproduces_the_moments():
@@ -305,7 +311,7 @@ def test_stiff_tendon_elastic_so_equals_rigid_so(cycle):
     assert np.abs(compliant.activation - rigid.activation).max() > 0.01
 
 
-def test_elastic_so_bad_input(unique_case, tmp_path):
+def test_elastic_so_bad_input(unique_case, tmp_path, caplog):
     t, p, lmt, vmt, act, arms, states, moments, res = unique_case
     bad = lmt.copy()
     bad[7, 1] = np.nan
@@ -323,6 +329,10 @@ def test_elastic_so_bad_input(unique_case, tmp_path):
         so.elastic_static_optimization(t, short, vmt, arms, moments, p)
     with pytest.raises(SolverError, match="Maximum_Iterations_Exceeded"):
         so.elastic_static_optimization(t, lmt, vmt, arms, moments, p, max_iterations=1)
+    logger = logging.getLogger("nmsm.test_elastic_so")
+    with caplog.at_level(logging.INFO, logger="nmsm.test_elastic_so"):
+        so.elastic_static_optimization(t, lmt, vmt, arms, moments, p, logger=logger)
+    assert "IPOPT Solve_Succeeded" in caplog.text
     folder = res.save(tmp_path / "eso")
     states_file = io.read_storage(folder / "fiber_states.sto")
     assert states_file["m0_normalized_fiber_length"].to_numpy() == pytest.approx(
