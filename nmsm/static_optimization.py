@@ -31,6 +31,11 @@ loading history, so the frames are coupled: one nonlinear program over the whole
 balance of :func:`nmsm.muscle.elastic_tendon_states` at every frame, fibre velocity from
 periodic second-order backward differences of the tendon stretch), solved by IPOPT with
 exact derivatives from CasADi.
+
+:func:`energy_static_optimization` keeps the rigid-tendon muscles and the moment constraint
+but minimizes a metabolic energy model's own (smooth) rate instead of the sum of squared
+activations: the least energy a model can assign to activations consistent with the
+moments. The problem is not convex; it is solved frame by frame by IPOPT from several starts.
 """
 from __future__ import annotations
 
@@ -574,3 +579,274 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
         tendon_force=tendon_force, solver_status=status, iterations=iterations,
         solve_seconds=seconds, max_equilibrium_residual=fibres.max_residual,
         fiber_states=fibres)
+
+
+# ------------------------------------------------------------ energy-minimizing activations
+#: Energy models :func:`energy_static_optimization` can minimize (keys of
+#: :data:`nmsm.metabolics.MODELS`), with the smooth form each uses.
+ENERGY_MODELS = ("U03", "U10", "B04")
+#: Energy-rate scale of the objective, W per kg of muscle: E_ref = this x total muscle mass.
+ENERGY_RATE_SCALE = 100.0
+
+
+@dataclass
+class EnergyStaticOptimizationResult(StaticOptimizationResult):
+    """:class:`StaticOptimizationResult` of :func:`energy_static_optimization` plus:
+    ``model`` (the energy model minimized), ``energy_rate`` (frames, muscles; W, the smooth
+    model's rate on the returned activations), ``energy`` (J, its trapezoidal integral over
+    the trial, all muscles), ``objective`` (the value minimized, dimensionless; see the
+    function), ``energy_scale`` (W, E_ref), the solver's record (``solver_status``:
+    ``Solve_Succeeded`` when every frame's kept solution has that IPOPT status, else
+    ``Solved_To_Acceptable_Level``; ``iterations`` and ``solve_seconds`` of all frames and
+    starts together; ``build_seconds``) and ``starts``: one dict per start (``start``,
+    ``frames_solved``, ``frames_chosen`` (frames where its solution was kept),
+    ``iterations``, ``seconds``, ``objective``, ``energy`` in J of its own solution)."""
+
+    model: str
+    energy_rate: np.ndarray
+    energy: float
+    objective: float
+    energy_scale: float
+    solver_status: str
+    iterations: int
+    solve_seconds: float
+    build_seconds: float
+    starts: list
+
+
+def rigid_tendon_energy_rate(model, activation, normalized_fiber_length, fiber_velocity,
+                             max_active_fiber_force, passive_fiber_force,
+                             active_force_length_multiplier, metabolic_parameters):
+    """Smooth per-muscle energy rate (W) of ``model`` (U03, U10 or B04) of a rigid-tendon
+    muscle whose fibre states do not depend on activation, with excitation = activation:
+    active fibre force = a x ``max_active_fiber_force`` (N, F_max f_L f_V). Vectors of one
+    length (muscle-frames) with ``metabolic_parameters`` of the same length; NumPy or
+    CasADi ``activation``. U03 is :func:`nmsm.metabolics.umberger2010_smooth` with
+    ``include_negative_mechanical_work=True``, U10 the same without, B04
+    :func:`nmsm.metabolics.bhargava2004_smooth`."""
+    from . import metabolics
+
+    a = activation
+    if model == "B04":
+        return metabolics.bhargava2004_smooth(
+            a, a, normalized_fiber_length, fiber_velocity, a * max_active_fiber_force,
+            passive_fiber_force, active_force_length_multiplier, metabolic_parameters)
+    if model in ("U03", "U10"):
+        return metabolics.umberger2010_smooth(
+            a, a, normalized_fiber_length, fiber_velocity, a * max_active_fiber_force,
+            active_force_length_multiplier, metabolic_parameters,
+            include_negative_mechanical_work=(model == "U03"))
+    raise DataError(f"unknown energy model '{model}' (use one of {', '.join(ENERGY_MODELS)})")
+
+
+def energy_static_optimization(time, muscle_tendon_length, muscle_tendon_velocity, moment_arms,
+                               inverse_dynamics_moments, params: muscle.MuscleParameters,
+                               metabolic_parameters, model="U10", coordinate_names=None,
+                               reserve_optimal_moment=0.01, regularization=1e-4, initial=None,
+                               max_iterations=1000, tolerance=1e-8,
+                               logger=None, verbose=False) -> EnergyStaticOptimizationResult:
+    """Rigid-tendon static optimization that minimizes a metabolic energy model.
+
+    Same muscle model, geometry and moment constraint as :func:`static_optimization`
+    (moment = A a + b + r = M^ID at every frame, 0 <= a <= 1), but the objective is the
+    chosen energy model's own smooth rate (:func:`rigid_tendon_energy_rate`: excitation =
+    activation, fibre length and velocity of the rigid tendon, independent of a; active
+    fibre force linear in a), summed over muscles and frames:
+
+    .. math:: \\min_{a, r} \\sum_k \\Big[\\frac{1}{E_{ref}} \\sum_i \\dot E_i(a_{ki})
+       + \\sum_j \\Big(\\frac{r_{kj}}{r^{opt}_j}\\Big)^2 + w \\sum_i a_{ki}^2\\Big]
+
+    with E_ref = :data:`ENERGY_RATE_SCALE` (100 W/kg) x total muscle mass (W; it makes the
+    energy term O(1) per frame like the sum of squares of :func:`static_optimization`, so
+    the reserve penalty keeps the same meaning) and ``regularization`` w (small; it only
+    breaks ties). ``metabolic_parameters`` (:class:`nmsm.metabolics.MetabolicParameters`,
+    the muscles of ``params`` in the same order) gives masses and fibre types; ``model``
+    is ``"U03"``, ``"U10"`` or ``"B04"``.
+
+    The problem is **not convex** (Umberger's A^0.6 and Bhargava's sin(pi a / 2) are
+    concave), so IPOPT (MUMPS, exact Hessian from CasADi, monotone barrier from mu = 0.01,
+    linear constraints) finds a local minimum. With rigid tendons the frames do not
+    interact, so the sum over frames is minimized frame by frame: one small NLP built once
+    with the frame's data as parameters and solved at every frame. (One NLP over all frames
+    has the same minimizers but was measured to stall: on the whole leg it had not
+    converged after 1000 iterations, because IPOPT's step length is shared by all frames and
+    the strongly concave A^0.6 near a = 0 makes some frame limit it at every iteration.)
+    Each frame is started from several points and the best converged local minimum is
+    kept (per frame, which is the best over all combinations of starts): by default the
+    sum-of-squares QP solution (:func:`static_optimization`), half of it, and the
+    solution of the mass-weighted QP (min sum m_i a_i^2); ``initial`` replaces them by one
+    array (frames, muscles) or a dict {label: array}. Raises :class:`SolverError` when
+    IPOPT fails from every start at some frame, :class:`DataError` on bad input.
+    ``logger`` gets one line per start; ``result.starts`` holds the record of each.
+    """
+    import time as _time
+
+    import casadi as ca
+
+    from . import metabolics
+
+    t = np.asarray(time, float).ravel()
+    lmt = np.atleast_2d(np.asarray(muscle_tendon_length, float))
+    vmt = np.atleast_2d(np.asarray(muscle_tendon_velocity, float))
+    arms = np.asarray(moment_arms, float)
+    target = np.atleast_2d(np.asarray(inverse_dynamics_moments, float))
+    names = list(params.names)
+    if model not in ENERGY_MODELS:
+        raise DataError(f"unknown energy model '{model}' (use one of {', '.join(ENERGY_MODELS)})")
+    n_frames, n_muscles = lmt.shape
+    if n_muscles != len(names):
+        raise DataError(f"geometry has {n_muscles} muscles, parameters {len(names)}")
+    if (vmt.shape != lmt.shape or arms.ndim != 3 or arms.shape[:2] != lmt.shape
+            or t.shape != (n_frames,) or target.shape != (n_frames, arms.shape[2])):
+        raise DataError(f"shapes disagree: time {t.shape}, lengths {lmt.shape}, velocities "
+                        f"{vmt.shape}, moment arms {arms.shape}, moments {target.shape} (need "
+                        "frames; frames x muscles; frames x muscles x coordinates; frames x "
+                        "coordinates)")
+    n_coords = arms.shape[2]
+    coords = list(coordinate_names) if coordinate_names is not None else [
+        f"coordinate_{j}" for j in range(n_coords)]
+    if len(coords) != n_coords:
+        raise DataError(f"{len(coords)} coordinate names for {n_coords} coordinates")
+    for label, values in (("muscle-tendon length", lmt), ("muscle-tendon velocity", vmt),
+                          ("moment arm", arms)):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            where = np.argwhere(bad)[0]
+            raise DataError(f"{label} is not finite at frame {where[0]}, muscle "
+                            f"'{names[where[1]]}'")
+    if not np.isfinite(target).all():
+        f, j = np.argwhere(~np.isfinite(target))[0]
+        raise DataError(f"inverse-dynamics moment is not finite at frame {f}, coordinate "
+                        f"'{coords[j]}'")
+    if n_frames > 1 and np.any(np.diff(t) <= 0):
+        raise DataError("time must increase")
+    mp = metabolic_parameters
+    if list(mp.names) != names:
+        raise DataError("metabolic parameters and muscle parameters name different muscles "
+                        f"(first difference: {next((f'{x} vs {y}' for x, y in zip(mp.names, names) if x != y), 'their number')})")
+    r_opt = np.broadcast_to(np.asarray(reserve_optimal_moment, float), (n_coords,))
+    if np.any(r_opt <= 0):
+        raise DataError("reserve_optimal_moment must be > 0")
+    if regularization < 0:
+        raise DataError(f"regularization must be >= 0, got {regularization}")
+
+    # --- fixed fibre states of the rigid tendon (metabolics.rigid_tendon_state at a = 1)
+    ones = np.ones_like(lmt)
+    state = metabolics.rigid_tendon_state(ones, ones, lmt, vmt, params)
+    fixed = np.stack([state.normalized_fiber_length, state.fiber_velocity,
+                      state.active_fiber_force, state.passive_fiber_force,
+                      state.active_force_length_multiplier], axis=1)  # (frames, 5, muscles)
+    energy_scale = ENERGY_RATE_SCALE * float(np.sum(mp.mass))
+
+    def rates_of(activation):  # (frames, muscles) -> W, NumPy
+        return np.stack([rigid_tendon_energy_rate(model, activation[k], *fixed[k], mp)
+                         for k in range(n_frames)])
+
+    # --- starting points
+    rigid = static_optimization(t, lmt, vmt, arms, target, params, coords, r_opt)
+    a_map, b = moment_model(lmt, vmt, arms, params)
+    if initial is None:
+        weighted = np.zeros_like(lmt)
+        h = np.concatenate([2.0 * mp.mass / np.mean(mp.mass), 2.0 / r_opt ** 2])
+        lb = np.concatenate([np.zeros(n_muscles), np.full(n_coords, -np.inf)])
+        ub = np.concatenate([np.ones(n_muscles), np.full(n_coords, np.inf)])
+        for k in range(n_frames):
+            x = _solve_box_qp(h, np.hstack([a_map[k], np.eye(n_coords)]), target[k] - b[k], lb, ub)
+            weighted[k] = x[:n_muscles]
+        starts = {"sum-of-squares QP": rigid.activation, "0.5 x QP": 0.5 * rigid.activation,
+                  "mass-weighted QP": weighted}
+    elif isinstance(initial, dict):
+        starts = dict(initial)
+    else:
+        starts = {"given": initial}
+    for label, value in starts.items():
+        value = np.asarray(value, float)
+        if value.shape != lmt.shape or not np.isfinite(value).all():
+            raise DataError(f"initial activations '{label}' must be finite, shape {lmt.shape} "
+                            f"(got {value.shape})")
+        starts[label] = np.clip(value, 0.0, 1.0)
+
+    # --- one NLP per frame (the frames are independent with rigid tendons), built once with
+    # the frame's data as parameters: x = [a, r], constraint A a + r = M^ID - b
+    build = _time.perf_counter()
+    act = ca.SX.sym("activation", n_muscles)
+    reserve = ca.SX.sym("reserve", n_coords)
+    a_par = ca.SX.sym("moment_matrix", n_coords, n_muscles)
+    state_par = ca.SX.sym("fiber_states", n_muscles, 5)
+    rate = rigid_tendon_energy_rate(model, act, *[state_par[:, c] for c in range(5)], mp)
+    objective = (ca.sum1(rate) / energy_scale + ca.sumsqr(reserve / r_opt)
+                 + regularization * ca.sumsqr(act))
+    solver = ca.nlpsol("energy_so", "ipopt", {
+        "x": ca.vertcat(act, reserve), "p": ca.vertcat(ca.vec(a_par), ca.vec(state_par)),
+        "f": objective, "g": ca.mtimes(a_par, act) + reserve}, {
+        "ipopt.linear_solver": "mumps", "ipopt.print_level": 5 if verbose else 0,
+        "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": int(max_iterations),
+        "ipopt.tol": float(tolerance), "ipopt.constr_viol_tol": 1e-10,
+        "ipopt.jac_c_constant": "yes", "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-2})
+    build_seconds = _time.perf_counter() - build
+    lbx = np.concatenate([np.zeros(n_muscles), np.full(n_coords, -np.inf)])
+    ubx = np.concatenate([np.ones(n_muscles), np.full(n_coords, np.inf)])
+    vec = lambda v: np.asarray(v, float).reshape(-1, order="F")  # noqa: E731
+    labels = list(starts)
+    n_starts = len(labels)
+    objective_of = np.full((n_starts, n_frames), np.inf)
+    solutions = np.zeros((n_starts, n_frames, n_muscles + n_coords))
+    statuses = np.empty((n_starts, n_frames), dtype=object)
+    iterations = np.zeros((n_starts, n_frames), dtype=int)
+    seconds = np.zeros(n_starts)
+    for s_idx, label in enumerate(labels):
+        a0 = starts[label]
+        r0 = target - b - np.einsum("fcm,fm->fc", a_map, a0)
+        start = _time.perf_counter()
+        for k in range(n_frames):
+            sol = solver(x0=np.concatenate([a0[k], r0[k]]), p=np.concatenate(
+                [vec(a_map[k]), vec(fixed[k].T)]), lbx=lbx, ubx=ubx, lbg=target[k] - b[k],
+                ubg=target[k] - b[k])
+            stats = solver.stats()
+            statuses[s_idx, k] = stats["return_status"]
+            iterations[s_idx, k] = int(stats["iter_count"])
+            solutions[s_idx, k] = np.asarray(sol["x"]).ravel()
+            if statuses[s_idx, k] in _IPOPT_SUCCESS:
+                objective_of[s_idx, k] = float(sol["f"])
+        seconds[s_idx] = _time.perf_counter() - start
+    failed = ~np.isfinite(objective_of).any(axis=0)
+    if failed.any():
+        k = int(np.argmax(failed))
+        raise SolverError(f"energy static optimization ({model}): IPOPT failed at frame {k} "
+                          "from every start: " + "; ".join(
+                              f"{lab}: {statuses[i, k]}" for i, lab in enumerate(labels)))
+    chosen = np.argmin(objective_of, axis=0)  # best start per frame (frames are independent)
+    x_best = solutions[chosen, np.arange(n_frames)]
+    activation = np.clip(x_best[:, :n_muscles], 0.0, 1.0)
+    reserves = x_best[:, n_muscles:]
+    rates = rates_of(activation)
+
+    def cycle_energy(r):
+        return metabolics.metabolic_cost(t, r.sum(axis=1)) if n_frames > 1 else float(r.sum())
+
+    records = []
+    for s_idx, label in enumerate(labels):
+        ok = np.isfinite(objective_of[s_idx])
+        a_s = np.clip(solutions[s_idx, :, :n_muscles], 0.0, 1.0)
+        records.append({
+            "start": label, "frames_solved": int(ok.sum()),
+            "frames_chosen": int((chosen == s_idx).sum()),
+            "iterations": int(iterations[s_idx].sum()), "seconds": float(seconds[s_idx]),
+            "objective": float(objective_of[s_idx].sum()) if ok.all() else float("inf"),
+            "energy": cycle_energy(rates_of(a_s)) if ok.all() else float("nan")})
+        if logger is not None:
+            logger.info("energy static optimization (%s), start '%s': IPOPT solved %d/%d "
+                        "frames, %d iterations, %.1f s, objective %.6g, energy %.4g J", model,
+                        label, ok.sum(), n_frames, iterations[s_idx].sum(), seconds[s_idx],
+                        records[-1]["objective"], records[-1]["energy"])
+    best_status = statuses[chosen, np.arange(n_frames)]
+    status = ("Solve_Succeeded" if all(x == "Solve_Succeeded" for x in best_status)
+              else "Solved_To_Acceptable_Level")
+    forces = muscle.muscle_tendon_force(activation, lmt, vmt, params)
+    return EnergyStaticOptimizationResult(
+        t, names, coords, activation, reserves, muscle.muscle_moments(forces, arms), target,
+        forces, model=model, energy_rate=rates, energy=cycle_energy(rates),
+        objective=float(objective_of[chosen, np.arange(n_frames)].sum()),
+        energy_scale=energy_scale, solver_status=status,
+        iterations=int(iterations.sum()), solve_seconds=float(seconds.sum()),
+        build_seconds=build_seconds, starts=records)

@@ -352,3 +352,132 @@ def test_casadi_tendon_curve_matches_numpy():
     forces = np.array([-0.1, 0.0, 0.5, 1.0])
     assert np.asarray(y(forces.reshape(1, -1))).ravel() == pytest.approx(
         muscle.tendon_length_from_force(forces, 0.03), rel=1e-14)
+
+
+# ------------------------------------------------------ energy-minimizing static optimization
+def _metabolic(p, mass=None):
+    from nmsm import metabolics as M
+
+    return M.MetabolicParameters.from_muscles(p.names, p.max_isometric_force,
+                                              p.optimal_fiber_length, p.max_contraction_velocity) \
+        if mass is None else M.MetabolicParameters(
+            p.names, p.max_isometric_force, p.optimal_fiber_length, p.max_contraction_velocity,
+            mass, np.array([0.8, 0.3]))
+
+
+@pytest.fixture(scope="module")
+def energy_cycle(cycle):
+    """Every 10th frame of the 9-muscle cycle, calibrated (reference MTP) parameters."""
+    lengths, speeds, arms, moments, generic = cycle
+    calibrated = so.read_osimx_parameters(OSIMX, generic)
+    frames = slice(0, None, 10)
+    data = (lengths.index.to_numpy()[frames], lengths.to_numpy()[frames], speeds[frames],
+            arms[frames], moments[frames])
+    qp = so.static_optimization(*data, calibrated, COORDS)
+    return data, calibrated, _metabolic(calibrated), qp
+
+
+@pytest.mark.parametrize("model", ["U03", "U10", "B04"])
+def test_energy_so_reproduces_moments_and_beats_the_qp(energy_cycle, model, caplog):
+    from nmsm import metabolics as M
+
+    data, calibrated, mp, qp = energy_cycle
+    t, lmt, vmt, arms, moments = data
+    assert np.abs(qp.reserve_moment).max() < 1e-3  # the QP needs no reserves here
+    with caplog.at_level(logging.INFO):
+        res = so.energy_static_optimization(*data, calibrated, mp, model, COORDS,
+                                            logger=logging.getLogger("test_energy_so"))
+    assert res.solver_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert "energy static optimization" in caplog.text and len(res.starts) == 3
+    # (a) the muscles alone reproduce inverse dynamics; moments are those of the muscle model
+    assert np.abs(res.moment_error).max() < 1e-6
+    assert np.all((res.activation >= 0) & (res.activation <= 1))
+    forces = muscle.muscle_tendon_force(res.activation, lmt, vmt, calibrated)
+    assert muscle.muscle_moments(forces, arms) == pytest.approx(res.muscle_moment, abs=1e-9)
+
+    # (b) the exact model's energy is lower on these activations than on the QP's
+    def exact(act):
+        rates = M.MODELS[model](M.rigid_tendon_state(act, act, lmt, vmt, calibrated), mp)
+        return rates.per_muscle, M.metabolic_cost(t, rates.per_muscle.sum(axis=1))
+
+    exact_rate, exact_energy = exact(res.activation)
+    _, qp_energy = exact(qp.activation)
+    assert exact_energy < 0.95 * qp_energy  # at least 5 % cheaper (measured 12-33 %)
+    # the smooth objective it minimized is within 1 % of the exact model (cycle energy;
+    # measured 0.5-0.7 %: the minimum sits where the smoothing is cheapest, near the
+    # switches) and within 2 W per muscle at every frame (measured 0.4-1.1 W)
+    assert res.energy == pytest.approx(exact_energy, rel=1e-2)
+    assert np.abs(res.energy_rate - exact_rate).max() < 2.0
+    # a different start cannot do better than the kept solution
+    other = so.energy_static_optimization(*data, calibrated, mp, model, COORDS,
+                                          initial=np.full(lmt.shape, 0.3))
+    assert res.objective <= other.objective + 1e-9
+
+
+def _two_muscle_frame():
+    p = muscle.MuscleParameters(["m0", "m1"], np.array([1500.0, 800.0]), np.full(2, 0.1),
+                                np.full(2, 0.2), np.zeros(2))
+    lmt, vmt = np.array([[0.3, 0.31]]), np.array([[-0.15, -0.05]])  # both shortening
+    arms = np.array([[[0.05], [0.04]]])
+    return p, lmt, vmt, arms, _metabolic(p, mass=np.array([0.5, 0.15]))
+
+
+@pytest.mark.parametrize("model,target", [("U10", 20.0), ("U10", 40.0), ("B04", 20.0)])
+def test_energy_so_finds_the_minimum_of_a_scan_of_the_feasible_line(model, target):
+    from nmsm import metabolics as M
+
+    p, lmt, vmt, arms, mp = _two_muscle_frame()
+    res = so.energy_static_optimization([0.0], lmt, vmt, arms, [[target]], p, mp, model)
+    # oracle: a_2 = (M - b - A_1 a_1) / A_2 on the segment where both are in [0, 1];
+    # the objective (without reserve) on 200001 points of that segment
+    a_map, b = so.moment_model(lmt, vmt, arms, p)
+    (a1_coef, a2_coef), rhs = a_map[0, 0], target - b[0, 0]
+    a1 = np.linspace(max(0.0, (rhs - a2_coef) / a1_coef), min(1.0, rhs / a1_coef), 200001)
+    a2 = (rhs - a1_coef * a1) / a2_coef
+    st = M.rigid_tendon_state(np.ones((1, 2)), np.ones((1, 2)), lmt, vmt, p)
+    fixed = [x[0] for x in (st.normalized_fiber_length, st.fiber_velocity, st.active_fiber_force,
+                            st.passive_fiber_force, st.active_force_length_multiplier)]
+    objective = 1e-4 * (a1 ** 2 + a2 ** 2)
+    for i, a in enumerate((a1, a2)):
+        one = M.MetabolicParameters([f"m{i}"], mp.max_isometric_force[i], 0.1, 10.0, mp.mass[i],
+                                    mp.slow_twitch_fraction[i])
+        objective = objective + so.rigid_tendon_energy_rate(
+            model, a, *[f[i] for f in fixed], one) / res.energy_scale
+    k = np.argmin(objective)
+    inner = (objective[1:-1] < objective[:-2]) & (objective[1:-1] < objective[2:])
+    minima = int(inner.sum() + (objective[0] < objective[1]) + (objective[-1] < objective[-2]))
+    # non-convex: U10 at 20 N m has a second local minimum (muscle 1 nearly off, a_2 ~ 2e-4,
+    # a basin narrower than IPOPT's push of the start into the interior); the result is
+    # the global one
+    assert minima == {("U10", 20.0): 2, ("U10", 40.0): 2, ("B04", 20.0): 1}[model, target]
+    assert res.activation[0] == pytest.approx([a1[k], a2[k]], abs=2e-5)
+    # the reserve (~1e-6 N m) lowers the optimum by less than 1e-6
+    assert objective[k] - 1e-6 < res.objective <= objective[k] + 1e-9
+    assert abs(res.reserve_moment[0, 0]) < 1e-4
+
+
+def test_energy_so_bad_input(energy_cycle):
+    data, calibrated, mp, _ = energy_cycle
+    t, lmt, vmt, arms, moments = data
+    with pytest.raises(DataError, match="unknown energy model 'U99'"):
+        so.energy_static_optimization(*data, calibrated, mp, "U99", COORDS)
+    with pytest.raises(DataError, match="different muscles"):
+        so.energy_static_optimization(*data, calibrated, _metabolic(calibrated.subset(
+            calibrated.names[::-1])), "U10", COORDS)
+    bad = moments.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(DataError, match="frame 2, coordinate 'knee_angle_r'"):
+        so.energy_static_optimization(t, lmt, vmt, arms, bad, calibrated, mp, "U10", COORDS)
+    bad_lmt = lmt.copy()
+    bad_lmt[1, 3] = np.inf
+    with pytest.raises(DataError, match=f"frame 1, muscle '{calibrated.names[3]}'"):
+        so.energy_static_optimization(t, bad_lmt, vmt, arms, moments, calibrated, mp, "U10",
+                                      COORDS)
+    with pytest.raises(DataError, match="shapes disagree"):
+        so.energy_static_optimization(t, lmt, vmt, arms, moments[:, :2], calibrated, mp, "U10",
+                                      COORDS)
+    with pytest.raises(DataError, match="initial activations 'given'"):
+        so.energy_static_optimization(*data, calibrated, mp, "U10", COORDS,
+                                      initial=np.zeros((2, 2)))
+    with pytest.raises(DataError, match="regularization"):
+        so.energy_static_optimization(*data, calibrated, mp, "U10", COORDS, regularization=-1)
