@@ -722,8 +722,10 @@ def energy_static_optimization(time, muscle_tendon_length, muscle_tendon_velocit
         raise DataError("time must increase")
     mp = metabolic_parameters
     if list(mp.names) != names:
+        first = next((f"'{x}' vs '{y}'" for x, y in zip(mp.names, names) if x != y),
+                     f"{len(mp.names)} vs {len(names)} muscles")
         raise DataError("metabolic parameters and muscle parameters name different muscles "
-                        f"(first difference: {next((f'{x} vs {y}' for x, y in zip(mp.names, names) if x != y), 'their number')})")
+                        f"(first difference: {first})")
     r_opt = np.broadcast_to(np.asarray(reserve_optimal_moment, float), (n_coords,))
     if np.any(r_opt <= 0):
         raise DataError("reserve_optimal_moment must be > 0")
