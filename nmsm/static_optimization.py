@@ -393,6 +393,44 @@ def frame_difference_matrix(n_frames, time_step, periodic=True):
     return d / (2.0 * dt)
 
 
+def _trajectory_inputs(time, muscle_tendon_length, muscle_tendon_velocity, moment_arms,
+                       inverse_dynamics_moments, params, coordinate_names):
+    """Arrays and names of a static-optimization problem over a trial, checked: shapes,
+    finite values (DataError naming frame and muscle or coordinate)."""
+    t = np.asarray(time, float).ravel()
+    lmt = np.atleast_2d(np.asarray(muscle_tendon_length, float))
+    vmt = np.atleast_2d(np.asarray(muscle_tendon_velocity, float))
+    arms = np.asarray(moment_arms, float)
+    target = np.atleast_2d(np.asarray(inverse_dynamics_moments, float))
+    names = list(params.names)
+    n_frames, n_muscles = lmt.shape
+    if n_muscles != len(names):
+        raise DataError(f"geometry has {n_muscles} muscles, parameters {len(names)}")
+    if (vmt.shape != lmt.shape or arms.ndim != 3 or arms.shape[:2] != lmt.shape
+            or t.shape != (n_frames,) or target.shape != (n_frames, arms.shape[2])):
+        raise DataError(f"shapes disagree: time {t.shape}, lengths {lmt.shape}, velocities "
+                        f"{vmt.shape}, moment arms {arms.shape}, moments {target.shape} (need "
+                        "frames; frames x muscles; frames x muscles x coordinates; frames x "
+                        "coordinates)")
+    n_coords = arms.shape[2]
+    coords = list(coordinate_names) if coordinate_names is not None else [
+        f"coordinate_{j}" for j in range(n_coords)]
+    if len(coords) != n_coords:
+        raise DataError(f"{len(coords)} coordinate names for {n_coords} coordinates")
+    for label, values in (("muscle-tendon length", lmt), ("muscle-tendon velocity", vmt),
+                          ("moment arm", arms)):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            where = np.argwhere(bad)[0]
+            raise DataError(f"{label} is not finite at frame {where[0]}, muscle "
+                            f"'{names[where[1]]}'")
+    if not np.isfinite(target).all():
+        f, j = np.argwhere(~np.isfinite(target))[0]
+        raise DataError(f"inverse-dynamics moment is not finite at frame {f}, coordinate "
+                        f"'{coords[j]}'")
+    return t, lmt, vmt, arms, target, names, coords
+
+
 def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_velocity, moment_arms,
                                 inverse_dynamics_moments, params: muscle.MuscleParameters,
                                 coordinate_names=None, reserve_optimal_moment=0.01,
@@ -434,37 +472,11 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
 
     import casadi as ca
 
-    t = np.asarray(time, float).ravel()
-    lmt = np.atleast_2d(np.asarray(muscle_tendon_length, float))
-    vmt = np.atleast_2d(np.asarray(muscle_tendon_velocity, float))
-    arms = np.asarray(moment_arms, float)
-    target = np.atleast_2d(np.asarray(inverse_dynamics_moments, float))
-    names = list(params.names)
+    t, lmt, vmt, arms, target, names, coords = _trajectory_inputs(
+        time, muscle_tendon_length, muscle_tendon_velocity, moment_arms,
+        inverse_dynamics_moments, params, coordinate_names)
     n_frames, n_muscles = lmt.shape
-    if n_muscles != len(names):
-        raise DataError(f"geometry has {n_muscles} muscles, parameters {len(names)}")
-    if (vmt.shape != lmt.shape or arms.ndim != 3 or arms.shape[:2] != lmt.shape
-            or t.shape != (n_frames,) or target.shape != (n_frames, arms.shape[2])):
-        raise DataError(f"shapes disagree: time {t.shape}, lengths {lmt.shape}, velocities "
-                        f"{vmt.shape}, moment arms {arms.shape}, moments {target.shape} (need "
-                        "frames; frames x muscles; frames x muscles x coordinates; frames x "
-                        "coordinates)")
     n_coords = arms.shape[2]
-    coords = list(coordinate_names) if coordinate_names is not None else [
-        f"coordinate_{j}" for j in range(n_coords)]
-    if len(coords) != n_coords:
-        raise DataError(f"{len(coords)} coordinate names for {n_coords} coordinates")
-    for label, values in (("muscle-tendon length", lmt), ("muscle-tendon velocity", vmt),
-                          ("moment arm", arms)):
-        bad = ~np.isfinite(values)
-        if bad.any():
-            where = np.argwhere(bad)[0]
-            raise DataError(f"{label} is not finite at frame {where[0]}, muscle "
-                            f"'{names[where[1]]}'")
-    if not np.isfinite(target).all():
-        f, j = np.argwhere(~np.isfinite(target))[0]
-        raise DataError(f"inverse-dynamics moment is not finite at frame {f}, coordinate "
-                        f"'{coords[j]}'")
     steps = np.diff(t)
     if n_frames < 4 or np.any(steps <= 0) or not np.allclose(steps, steps[0], rtol=1e-6,
                                                                atol=1e-12):
@@ -685,39 +697,13 @@ def energy_static_optimization(time, muscle_tendon_length, muscle_tendon_velocit
 
     from . import metabolics
 
-    t = np.asarray(time, float).ravel()
-    lmt = np.atleast_2d(np.asarray(muscle_tendon_length, float))
-    vmt = np.atleast_2d(np.asarray(muscle_tendon_velocity, float))
-    arms = np.asarray(moment_arms, float)
-    target = np.atleast_2d(np.asarray(inverse_dynamics_moments, float))
-    names = list(params.names)
     if model not in ENERGY_MODELS:
         raise DataError(f"unknown energy model '{model}' (use one of {', '.join(ENERGY_MODELS)})")
+    t, lmt, vmt, arms, target, names, coords = _trajectory_inputs(
+        time, muscle_tendon_length, muscle_tendon_velocity, moment_arms,
+        inverse_dynamics_moments, params, coordinate_names)
     n_frames, n_muscles = lmt.shape
-    if n_muscles != len(names):
-        raise DataError(f"geometry has {n_muscles} muscles, parameters {len(names)}")
-    if (vmt.shape != lmt.shape or arms.ndim != 3 or arms.shape[:2] != lmt.shape
-            or t.shape != (n_frames,) or target.shape != (n_frames, arms.shape[2])):
-        raise DataError(f"shapes disagree: time {t.shape}, lengths {lmt.shape}, velocities "
-                        f"{vmt.shape}, moment arms {arms.shape}, moments {target.shape} (need "
-                        "frames; frames x muscles; frames x muscles x coordinates; frames x "
-                        "coordinates)")
     n_coords = arms.shape[2]
-    coords = list(coordinate_names) if coordinate_names is not None else [
-        f"coordinate_{j}" for j in range(n_coords)]
-    if len(coords) != n_coords:
-        raise DataError(f"{len(coords)} coordinate names for {n_coords} coordinates")
-    for label, values in (("muscle-tendon length", lmt), ("muscle-tendon velocity", vmt),
-                          ("moment arm", arms)):
-        bad = ~np.isfinite(values)
-        if bad.any():
-            where = np.argwhere(bad)[0]
-            raise DataError(f"{label} is not finite at frame {where[0]}, muscle "
-                            f"'{names[where[1]]}'")
-    if not np.isfinite(target).all():
-        f, j = np.argwhere(~np.isfinite(target))[0]
-        raise DataError(f"inverse-dynamics moment is not finite at frame {f}, coordinate "
-                        f"'{coords[j]}'")
     if n_frames > 1 and np.any(np.diff(t) <= 0):
         raise DataError("time must increase")
     mp = metabolic_parameters
