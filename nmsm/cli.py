@@ -30,6 +30,7 @@ PHASES = {
     "mtp": "nmsm.mtp",
     "gcp": "nmsm.gcp",
     "ncp": "nmsm.ncp",
+    "metabolics": "nmsm.metabolics_phase",
     "tracking": "nmsm.ocp",
     "track": "nmsm.ocp",
     "verify": "nmsm.ocp",

@@ -320,3 +320,25 @@ def test_surrogate_geometry_runs_and_is_close_to_muscle_analysis(tmp_path, api):
     with pytest.raises(SettingsError, match="either 'muscle_analysis' or 'surrogate'"):
         run(tmp_path, activations=str(ACTIVATIONS), surrogate=str(tmp_path / "surrogate.json"),
             kinematics=str(ik))
+
+
+def test_command_line_phase(tmp_path, capsys):
+    """`nmsm template metabolics` prints the template; `nmsm metabolics FILE` writes the
+    same summary as run_settings; a settings error exits with 1."""
+    from nmsm import cli
+
+    assert cli.main(["template", "metabolics"]) == 0
+    assert "static_optimization" in capsys.readouterr().out
+    path = write_settings(tmp_path, activations=str(ACTIVATIONS))
+    assert cli.main(["metabolics", str(path)]) == 0
+    by_cli = pd.read_csv(tmp_path / "results" / "summary.csv")
+    (tmp_path / "api").mkdir()
+    run(tmp_path / "api", activations=str(ACTIVATIONS))
+    by_api = pd.read_csv(tmp_path / "api" / "results" / "summary.csv")
+    numeric = by_api.select_dtypes("number").columns
+    np.testing.assert_allclose(by_cli[numeric].to_numpy(), by_api[numeric].to_numpy(),
+                               rtol=1e-12)
+    (tmp_path / "bad").mkdir()
+    bad = write_settings(tmp_path / "bad", activations=str(ACTIVATIONS), models=["U99"])
+    assert cli.main(["metabolics", str(bad)]) == 1
+    assert "U99" in capsys.readouterr().err
