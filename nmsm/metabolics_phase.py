@@ -295,14 +295,9 @@ def run_settings(settings: dict, settings_path=None) -> dict:
     from .ncp import _on_frames, _pick, _read_table
     from .opensim_bridge import call
     from .runtime import phase_logger, write_json
-    from .settings import parse_template, resolve_path
+    from .settings import resolve_path, with_defaults
 
-    if "_settings_path" not in settings:
-        defaults = parse_template(SETTINGS_TEMPLATE)
-        defaults.update(settings)
-        settings = defaults
-        if settings_path is not None:
-            settings["_settings_path"] = str(Path(settings_path).resolve())
+    settings = with_defaults(settings, SETTINGS_TEMPLATE, settings_path)
     src = settings.get("_settings_path", "settings")
     checked = _check_settings(settings, src)
     log = phase_logger("metabolics")  # console only until every input has been read

@@ -1310,14 +1310,9 @@ moment_rmse_limit = []                 # N m per coordinate, e.g. [4.6, 3.4, 4.9
 def run_settings(settings: dict, settings_path=None) -> NCPResult:
     """Run NCP from a settings dict (see :data:`SETTINGS_TEMPLATE`); write the results."""
     from .runtime import Checkpoint, phase_logger
-    from .settings import parse_template, resolve_path
+    from .settings import resolve_path, with_defaults
 
-    if "_settings_path" not in settings:
-        defaults = parse_template(SETTINGS_TEMPLATE)
-        defaults.update(settings)
-        settings = defaults
-        if settings_path is not None:
-            settings["_settings_path"] = str(Path(settings_path).resolve())
+    settings = with_defaults(settings, SETTINGS_TEMPLATE, settings_path)
     src = settings.get("_settings_path", "settings")
     results = resolve_path(settings, "results_directory", must_exist=False)
     logger = phase_logger("ncp", results)

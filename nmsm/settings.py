@@ -59,6 +59,19 @@ def _same_kind(default, value) -> bool:
     return isinstance(value, type(default))
 
 
+def with_defaults(settings: dict, template: str, settings_path=None) -> dict:
+    """``settings`` completed with the defaults of ``template`` (a dict from
+    :func:`load_settings` is returned as it is); ``settings_path`` (the file relative paths
+    refer to) is recorded as ``_settings_path``."""
+    if "_settings_path" in settings:
+        return settings
+    out = parse_template(template)
+    out.update(settings)
+    if settings_path is not None:
+        out["_settings_path"] = str(Path(settings_path).resolve())
+    return out
+
+
 def load_settings(path, template: str) -> dict:
     """Read the TOML file ``path`` and merge it over the defaults of ``template``."""
     path = Path(path)
