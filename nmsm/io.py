@@ -923,3 +923,38 @@ def read_c3d(path, *, gaps="warn", cop_min_force=20.0) -> C3DData:
             platforms.append(info)
     return C3DData(markers=markers, analogs=analogs, forces=forces, point_rate=point_rate,
                    analog_rate=analog_rate, source=str(p), platforms=platforms)
+
+
+def read_table(path) -> pd.DataFrame:
+    """:func:`read_storage` of ``path``, with a DataError naming the file when it is missing."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("file not found", path=path)
+    return read_storage(path)
+
+
+def on_frames(df: pd.DataFrame, time, path) -> pd.DataFrame:
+    """Rows of ``df`` (index = time, s) at ``time``: exact when the times agree, else linear
+    interpolation; DataError naming ``path`` when ``df`` does not cover ``time``."""
+    t = df.index.to_numpy(float)
+    if len(t) == len(time) and np.allclose(t, time, atol=1e-6):
+        return df.set_axis(pd.Index(time, name="time"))
+    if time[0] < t[0] - 1e-6 or time[-1] > t[-1] + 1e-6:
+        raise DataError(f"covers {t[0]:.4f}-{t[-1]:.4f} s but the cycle needs "
+                        f"{time[0]:.4f}-{time[-1]:.4f} s", path=path)
+    return pd.DataFrame({c: np.interp(time, t, df[c].to_numpy(float)) for c in df.columns},
+                        index=pd.Index(time, name="time"))
+
+
+def pick_columns(df: pd.DataFrame, names, path, suffixes=("",)) -> np.ndarray:
+    """Columns ``name + suffix`` of ``df`` for each of ``names`` (the first suffix found), as
+    an array (rows, names); DataError naming ``path`` and the missing column."""
+    out = []
+    for name in names:
+        for suffix in suffixes:
+            if name + suffix in df.columns:
+                out.append(df[name + suffix].to_numpy(float))
+                break
+        else:
+            raise DataError(f"no column for '{name}'", path=path, column=name)
+    return np.column_stack(out)

@@ -175,7 +175,8 @@ def _check_settings(settings, src) -> dict:
 def _geometry(settings, model, muscles_wanted, frames_time, coordinates, model_muscles, log):
     """Muscle-tendon lengths, velocities (frames, muscles) and moment arms (frames,
     muscles, coordinates) with the frames' time; from MuscleAnalysis or a surrogate."""
-    from .ncp import _on_frames, _pick, _read_table, _surrogate_geometry
+    from .io import on_frames, pick_columns, read_table
+    from .ncp import surrogate_geometry
     from .settings import resolve_path
 
     if settings["surrogate"]:
@@ -184,7 +185,7 @@ def _geometry(settings, model, muscles_wanted, frames_time, coordinates, model_m
         if frames_time is None:
             raise SettingsError(f"{settings.get('_settings_path', 'settings')}: with a surrogate "
                                 "the frames come from the activations or the inverse dynamics")
-        geo = _surrogate_geometry(surrogate, kinematics, model, frames_time, coordinates)
+        geo = surrogate_geometry(surrogate, kinematics, model, frames_time, coordinates)
         available = geo["muscles"]
         where = f"surrogate {surrogate}"
         muscles = muscles_wanted or [m for m in model_muscles if m in available]
@@ -199,26 +200,26 @@ def _geometry(settings, model, muscles_wanted, frames_time, coordinates, model_m
     folder = resolve_path(settings, "muscle_analysis")
     trial = settings["trial"]
     length_path = folder / f"{trial}_Length.sto"
-    lengths = _read_table(length_path)
+    lengths = read_table(length_path)
     time = lengths.index.to_numpy(float)
     muscles = muscles_wanted or [m for m in model_muscles if m in lengths.columns]
     if not muscles:
         raise DataError(f"no muscle of the model has geometry in {length_path}")
     velocity_path = folder / f"{trial}_Velocity.sto"
-    velocities = _read_table(velocity_path)
+    velocities = read_table(velocity_path)
     if not _frames_match(velocities.index.to_numpy(float), time):
         raise _frames_error(velocity_path, velocities.index.to_numpy(float), time,
                             f"length file {length_path}")
     arms = []
     for c in coordinates:
         arm_path = folder / f"{trial}_MomentArm_{c}.sto"
-        table = _read_table(arm_path)
-        arms.append(_pick(_on_frames(table, time, arm_path), muscles, arm_path))
+        table = read_table(arm_path)
+        arms.append(pick_columns(on_frames(table, time, arm_path), muscles, arm_path))
     arm_values = np.stack(arms, axis=2) if arms else np.zeros((len(time), len(muscles), 0))
     log.info("geometry: MuscleAnalysis %s, trial %s: %d frames, %.3f-%.3f s",
              folder, trial, len(time), time[0], time[-1])
-    return (time, muscles, _pick(lengths, muscles, length_path),
-            _pick(velocities, muscles, velocity_path), arm_values,
+    return (time, muscles, pick_columns(lengths, muscles, length_path),
+            pick_columns(velocities, muscles, velocity_path), arm_values,
             {"muscle_analysis": str(folder), "trial": trial})
 
 
@@ -292,7 +293,7 @@ def run_settings(settings: dict, settings_path=None) -> dict:
     """
     from . import io
     from . import metabolics as M
-    from .ncp import _on_frames, _pick, _read_table
+    from .io import on_frames, pick_columns, read_table
     from .opensim_bridge import call
     from .runtime import phase_logger, write_json
     from .settings import resolve_path, with_defaults
@@ -335,7 +336,7 @@ def run_settings(settings: dict, settings_path=None) -> dict:
             raise SettingsError(f"{src}: setting 'coordinates' is empty; static optimization "
                                 "needs the moments to reproduce")
         inverse_path = resolve_path(settings, "inverse_dynamics")
-        inverse = _read_table(inverse_path)
+        inverse = read_table(inverse_path)
     # frames: the geometry's (MuscleAnalysis), or with a surrogate the activations' / ID's
     frames_time = None
     if settings["surrogate"]:
@@ -367,7 +368,7 @@ def run_settings(settings: dict, settings_path=None) -> dict:
     if activation_path is not None:
         _, activation = read_activation_file(activation_path, muscles, model_muscles, time)
     else:
-        moments = _pick(_on_frames(inverse, time, inverse_path), coordinates, inverse_path,
+        moments = pick_columns(on_frames(inverse, time, inverse_path), coordinates, inverse_path,
                         suffixes=("_moment", ""))
         bad = ~np.isfinite(moments)
         if bad.any():

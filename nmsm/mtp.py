@@ -62,6 +62,7 @@ import pandas as pd
 
 from . import muscle as _muscle
 from .errors import DataError, ModelError, SettingsError, SolverError
+from .io import pick_columns, read_table
 from .muscle import MuscleParameters
 
 #: the design variables, per muscle (or per group of muscles sharing them)
@@ -286,27 +287,6 @@ class PassiveTrial:
     joint_moments: np.ndarray
 
 
-def _read(path):
-    from .io import read_storage
-
-    path = Path(path)
-    if not path.is_file():
-        raise DataError("file not found", path=path)
-    return read_storage(path)
-
-
-def _columns(df, names, path, suffixes=("",)):
-    out = []
-    for name in names:
-        for suffix in suffixes:
-            if name + suffix in df.columns:
-                out.append(df[name + suffix].to_numpy(float))
-                break
-        else:
-            raise DataError(f"no column for '{name}'", path=path, column=name)
-    return np.column_stack(out)
-
-
 def _on_time(df, time, path):
     """Rows of ``df`` at ``time`` (exact when the times agree, else linear interpolation)."""
     t = df.index.to_numpy(float)
@@ -322,19 +302,19 @@ def _on_time(df, time, path):
 def _read_muscle_analysis(folder, prefix, muscles, coordinates, time=None):
     folder = Path(folder)
     length_path = folder / f"{prefix}_Length.sto"
-    lengths = _read(length_path)
+    lengths = read_table(length_path)
     if time is None:
         time = lengths.index.to_numpy(float)
-    out = {"lengths": _columns(_on_time(lengths, time, length_path), muscles, length_path)}
+    out = {"lengths": pick_columns(_on_time(lengths, time, length_path), muscles, length_path)}
     velocity_path = folder / f"{prefix}_Velocity.sto"
     if velocity_path.is_file():
-        v = _read(velocity_path)
-        out["velocities"] = _columns(_on_time(v, time, velocity_path), muscles, velocity_path)
+        v = read_table(velocity_path)
+        out["velocities"] = pick_columns(_on_time(v, time, velocity_path), muscles, velocity_path)
     arms = []
     for coordinate in coordinates:
         arm_path = folder / f"{prefix}_MomentArm_{coordinate}.sto"
-        df = _read(arm_path)
-        arms.append(_columns(_on_time(df, time, arm_path), muscles, arm_path))
+        df = read_table(arm_path)
+        arms.append(pick_columns(_on_time(df, time, arm_path), muscles, arm_path))
     out["moment_arms"] = np.stack(arms, axis=2)
     out["time"] = np.asarray(time, float)
     return out
@@ -347,19 +327,19 @@ def load_trial(data_dir, trial, muscles, coordinates, emg_channels=None) -> Tria
     """
     data_dir = Path(data_dir)
     id_path = data_dir / "IDData" / f"{trial}.sto"
-    moments = _read(id_path)
+    moments = read_table(id_path)
     time = moments.index.to_numpy(float)
-    joint_moments = _columns(moments, coordinates, id_path, ("_moment", "_force", ""))
+    joint_moments = pick_columns(moments, coordinates, id_path, ("_moment", "_force", ""))
     ma = _read_muscle_analysis(data_dir / "MAData" / trial, trial, muscles, coordinates, time)
     if "velocities" not in ma:
         raise DataError("muscle-tendon velocities missing",
                         path=data_dir / "MAData" / trial / f"{trial}_Velocity.sto")
     emg_path = data_dir / "EMGData" / f"{trial}.sto"
-    emg = _read(emg_path)
+    emg = read_table(emg_path)
     channels = list(emg.columns) if emg_channels is None else list(emg_channels)
     return Trial(trial, time, list(muscles), list(coordinates), ma["lengths"],
                  ma["velocities"], ma["moment_arms"], joint_moments,
-                 emg.index.to_numpy(float), _columns(emg, channels, emg_path), channels)
+                 emg.index.to_numpy(float), pick_columns(emg, channels, emg_path), channels)
 
 
 def load_passive_trials(passive_dir, muscles, coordinates) -> list:
@@ -372,13 +352,13 @@ def load_passive_trials(passive_dir, muscles, coordinates) -> list:
     out = []
     for name in names:
         id_path = passive_dir / "IDData" / f"{name}.sto"
-        moments = _read(id_path)
+        moments = read_table(id_path)
         time = moments.index.to_numpy(float)
         ma = _read_muscle_analysis(passive_dir / "MAData" / name, f"{name}_MuscleAnalysis",
                                    muscles, coordinates, time)
         out.append(PassiveTrial(name, list(muscles), list(coordinates), ma["lengths"],
                                 ma["moment_arms"],
-                                _columns(moments, coordinates, id_path, ("", "_moment"))))
+                                pick_columns(moments, coordinates, id_path, ("", "_moment"))))
     return out
 
 
@@ -1428,13 +1408,13 @@ def _trial_from_files_and_surrogate(data_dir, trial_name, muscles, coordinates, 
     """Trial with ID moments and EMG from files and geometry from the surrogate."""
     data_dir = Path(data_dir)
     id_path = data_dir / "IDData" / f"{trial_name}.sto"
-    moments = _read(id_path)
+    moments = read_table(id_path)
     time = moments.index.to_numpy(float)
-    joint_moments = _columns(moments, coordinates, id_path, ("_moment", "_force", ""))
+    joint_moments = pick_columns(moments, coordinates, id_path, ("_moment", "_force", ""))
     kin = _on_time(kinematics, time, data_dir / "IKData" / f"{trial_name}.sto")
     lengths, velocities, arms = geometry_from_surrogate(surrogate, kin, muscles, coordinates)
     emg_path = data_dir / "EMGData" / f"{trial_name}.sto"
-    emg = _read(emg_path)
+    emg = read_table(emg_path)
     return Trial(trial_name, time, list(muscles), list(coordinates), lengths, velocities,
                  arms, joint_moments, emg.index.to_numpy(float),
                  emg.to_numpy(float), list(emg.columns))
@@ -1639,7 +1619,7 @@ def whole_leg_setup(model_path, data_dir, surrogate, kinematics=None, trial_name
         m for g in _groups_from(groups, missing_groups, str(model_path),
                                 "missing_groups").values() for m in g))
     emg_path = data_dir / "EMGData" / f"{trial_name}.sto"
-    emg_channels = list(_read(emg_path).columns)
+    emg_channels = list(read_table(emg_path).columns)
     emg_map = check_channel_map(WHOLE_LEG_CHANNEL_MUSCLES if channel_muscles is None
                                 else channel_muscles, emg_channels, muscles, synergy_muscles,
                                 source=str(emg_path))
@@ -1695,7 +1675,7 @@ def read_reference_results(folder) -> dict:
 
     def table(kind):
         path = analysis / kind / f"gait_1_{kind}.sto"
-        return _read(path) if path.is_file() else None
+        return read_table(path) if path.is_file() else None
 
     moments = table("modelJointMomentsSynx")
     if moments is None:

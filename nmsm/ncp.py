@@ -54,6 +54,7 @@ from scipy.interpolate import BSpline
 from scipy.optimize import linear_sum_assignment
 
 from .errors import DataError, ModelError, SettingsError, SolverError
+from .io import on_frames, pick_columns, read_table
 
 # ----------------------------------------------------------------------------------------
 # Non-negative matrix factorization
@@ -959,39 +960,6 @@ def read_mtp_parameters(path, parameters):
                             parameters.max_contraction_velocity)
 
 
-def _read_table(path):
-    from .io import read_storage
-
-    path = Path(path)
-    if not path.is_file():
-        raise DataError("file not found", path=path)
-    return read_storage(path)
-
-
-def _on_frames(df, time, path):
-    """Rows of ``df`` at ``time``: exact when the times agree, else linear interpolation."""
-    t = df.index.to_numpy(float)
-    if len(t) == len(time) and np.allclose(t, time, atol=1e-6):
-        return df.set_axis(pd.Index(time, name="time"))
-    if time[0] < t[0] - 1e-6 or time[-1] > t[-1] + 1e-6:
-        raise DataError(f"covers {t[0]:.4f}-{t[-1]:.4f} s but the cycle needs "
-                        f"{time[0]:.4f}-{time[-1]:.4f} s", path=path)
-    return pd.DataFrame({c: np.interp(time, t, df[c].to_numpy(float)) for c in df.columns},
-                        index=pd.Index(time, name="time"))
-
-
-def _pick(df, names, path, suffixes=("",)):
-    out = []
-    for name in names:
-        for suffix in suffixes:
-            if name + suffix in df.columns:
-                out.append(df[name + suffix].to_numpy(float))
-                break
-        else:
-            raise DataError(f"no column for '{name}'", path=path, column=name)
-    return np.column_stack(out)
-
-
 def load_ncp_data(model, activations, inverse_dynamics, muscle_analysis, trial, coordinates,
                   muscle_parameters=None, muscles=None, untracked_muscles=(),
                   max_contraction_velocity_factor=10.0, surrogate=None,
@@ -1019,18 +987,18 @@ def load_ncp_data(model, activations, inverse_dynamics, muscle_analysis, trial, 
     model = Path(model)
     coordinates = list(coordinates)
     inverse_path = Path(inverse_dynamics)
-    inverse = _read_table(inverse_path)
+    inverse = read_table(inverse_path)
     time = inverse.index.to_numpy(float)
     info = call("model_info", str(model))
     model_muscles = [m["name"] for m in info["muscles"]]
     if surrogate is not None:
-        geometry = _surrogate_geometry(surrogate, kinematics, model, time, coordinates)
+        geometry = surrogate_geometry(surrogate, kinematics, model, time, coordinates)
         available = geometry["muscles"]
         where = f"surrogate ({geometry['source']})"
     else:
         ma = Path(muscle_analysis)
         length_path = ma / f"{trial}_Length.sto"
-        lengths = _on_frames(_read_table(length_path), time, length_path)
+        lengths = on_frames(read_table(length_path), time, length_path)
         available = list(lengths.columns)
         where = str(length_path)
     if muscles is None:
@@ -1062,17 +1030,17 @@ def load_ncp_data(model, activations, inverse_dynamics, muscle_analysis, trial, 
         ma = f"surrogate {geometry['source']}, kinematics {kinematics}"
     else:
         velocity_path = ma / f"{trial}_Velocity.sto"
-        velocities = _on_frames(_read_table(velocity_path), time, velocity_path)
+        velocities = on_frames(read_table(velocity_path), time, velocity_path)
         arms = []
         for c in coordinates:
             arm_path = ma / f"{trial}_MomentArm_{c}.sto"
-            arms.append(_pick(_on_frames(_read_table(arm_path), time, arm_path), muscles,
+            arms.append(pick_columns(on_frames(read_table(arm_path), time, arm_path), muscles,
                               arm_path))
-        length_values = _pick(lengths, muscles, length_path)
-        velocity_values = _pick(velocities, muscles, velocity_path)
+        length_values = pick_columns(lengths, muscles, length_path)
+        velocity_values = pick_columns(velocities, muscles, velocity_path)
         arm_values = np.stack(arms, axis=2)
     activation_path = Path(activations)
-    acts = _on_frames(_read_table(activation_path), time, activation_path)
+    acts = on_frames(read_table(activation_path), time, activation_path)
     untracked = set(untracked_muscles)
     unknown = untracked - set(muscles)
     if unknown:
@@ -1082,7 +1050,7 @@ def load_ncp_data(model, activations, inverse_dynamics, muscle_analysis, trial, 
         time=time, muscles=muscles, coordinates=coordinates,
         muscle_tendon_lengths=length_values, muscle_tendon_velocities=velocity_values,
         moment_arms=arm_values,
-        inverse_dynamics_moments=_pick(inverse, coordinates, inverse_path,
+        inverse_dynamics_moments=pick_columns(inverse, coordinates, inverse_path,
                                        suffixes=("_moment", "")),
         parameters=params, activations=acts[tracked],
         source={"model": str(model), "activations": str(activation_path),
@@ -1091,7 +1059,7 @@ def load_ncp_data(model, activations, inverse_dynamics, muscle_analysis, trial, 
     )
 
 
-def _surrogate_geometry(surrogate, kinematics, model, time, coordinates) -> dict:
+def surrogate_geometry(surrogate, kinematics, model, time, coordinates) -> dict:
     """Lengths, velocities, moment arms over ``time`` from a muscle-geometry surrogate."""
     from .io import read_storage
     from .surrogate import MuscleSurrogate
@@ -1105,8 +1073,8 @@ def _surrogate_geometry(surrogate, kinematics, model, time, coordinates) -> dict
     kin_path = Path(kinematics)
     if not kin_path.is_file():
         raise DataError("kinematics file not found", path=kin_path)
-    kin = _on_frames(read_storage(kin_path, model=str(model), to_radians=True), time, kin_path)
-    q = _pick(kin, sur.coordinate_names, kin_path)
+    kin = on_frames(read_storage(kin_path, model=str(model), to_radians=True), time, kin_path)
+    q = pick_columns(kin, sur.coordinate_names, kin_path)
     qdot = np.gradient(q, time, axis=0)
     missing = [c for c in coordinates if c not in sur.coordinate_names]
     if missing:

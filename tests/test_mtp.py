@@ -267,7 +267,7 @@ def test_whole_leg_channel_map_and_setup():
     model = ROOT / "models" / "UF_Subject_3_Scaled.osim"
     groups = mtp.read_osim_groups(model)
     right = groups["right_leg"]
-    channels = list(mtp._read(ROOT / "preprocessed" / "EMGData" / "gait_1.sto").columns)
+    channels = list(mtp.read_table(ROOT / "preprocessed" / "EMGData" / "gait_1.sto").columns)
     synergy = [m for g in mtp.WHOLE_LEG_MISSING_GROUPS for m in groups[g]]
     emg_map = mtp.check_channel_map(mtp.WHOLE_LEG_CHANNEL_MUSCLES, channels, right, synergy)
     assert len(right) == 43 and len(channels) == 28
