@@ -1528,12 +1528,7 @@ def track(model, data: GaitData, *, mesh_intervals=DEFAULTS["mesh_intervals"],
     forward = model.forward_translation()
     guess_G = exp["G"]
     if contact is not None:
-        contact = contact if isinstance(contact, ContactModel) else ContactModel(model, contact)
-        if contact.model is not model and contact.model.free != model.free:
-            raise SettingsError("the contact model was built on other free coordinates")
-        if [f.hindfoot_body for f in contact.feet] != list(model.load_bodies):
-            raise SettingsError(f"the contact model's feet ({[f.hindfoot_body for f in contact.feet]}) "
-                                f"are not the loaded bodies {model.load_bodies} in order")
+        contact = _as_contact_model(model, contact)
         guess_G = contact.reactions(exp["q"], exp["u"], exp["P"])
         settings.update(contact=[f.source for f in contact.feet],
                         contact_elements=contact.n_elements)
@@ -1933,15 +1928,21 @@ def _synergy_result(result: TrackingResult, model, muscles: MuscleActuation, sol
     return out
 
 
+def _check_synergy_result(result, model, muscles, needed_by: str, label: str):
+    """``result`` must be a synergy-driven result with as many synergies as ``muscles``
+    (checked against ``model``); DataError naming ``needed_by`` and ``label`` otherwise."""
+    if not isinstance(result, SynergyTrackingResult):
+        raise DataError(f"{needed_by} needs a synergy-driven {label} result")
+    muscles.check(model)
+    if muscles.n_synergies != result.synergy_activations.shape[1]:
+        raise DataError(f"the {label} has {result.synergy_activations.shape[1]} "
+                        f"synergies, the muscles {muscles.n_synergies}")
+
+
 def _verification_synergy_error(model, tracking, muscles, synergy_activation_error):
     """Check a synergy-driven verification's inputs; its allowable synergy-activation
     error (default: the tracking's / 100)."""
-    if not isinstance(tracking, SynergyTrackingResult):
-        raise DataError("synergy-driven verification needs a synergy-driven tracking result")
-    muscles.check(model)
-    if muscles.n_synergies != tracking.synergy_activations.shape[1]:
-        raise DataError(f"the tracking has {tracking.synergy_activations.shape[1]} "
-                        f"synergies, the muscles {muscles.n_synergies}")
+    _check_synergy_result(tracking, model, muscles, "synergy-driven verification", "tracking")
     if synergy_activation_error is None:
         return tracking.settings["synergy_activation_error"] / 100
     return synergy_activation_error
@@ -2244,12 +2245,7 @@ def _synergy_design_spec(spec, model, reference, muscles, strength, strength_bou
                          assistive_torques=None, assistive_nodes=6):
     """The synergy-driven additions to a design spec: (spec, muscles with the fixed
     strength scales, settings to record)."""
-    if not isinstance(reference, SynergyTrackingResult):
-        raise DataError("a synergy-driven design needs a synergy-driven reference result")
-    muscles.check(model)
-    if muscles.n_synergies != reference.synergy_activations.shape[1]:
-        raise DataError(f"the reference has {reference.synergy_activations.shape[1]} "
-                        f"synergies, the muscles {muscles.n_synergies}")
+    _check_synergy_result(reference, model, muscles, "a synergy-driven design", "reference")
     if list(reference.muscle_names) != muscles.muscle_names:
         raise DataError(f"the reference was solved with muscles {reference.muscle_names}, "
                         f"not {muscles.muscle_names}")
