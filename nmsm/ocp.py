@@ -2751,6 +2751,16 @@ def _as_contact_model(model: TorqueDrivenModel, contact) -> ContactModel:
     return contact
 
 
+def _contact_start(model: TorqueDrivenModel, result: TrackingResult, contact, label: str):
+    """(contact model, result settings, mesh intervals) for a verification or design with
+    modeled contact that starts from ``result`` (checked against ``model`` and the contact)."""
+    contact = _as_contact_model(model, contact)
+    _check_contact_result(result, contact, label)
+    if result.coordinate_names != model.free:
+        raise DataError(f"the {label} result was made with other free coordinates")
+    return contact, result.settings, int(result.settings["mesh_intervals"])
+
+
 def _check_contact_result(result: TrackingResult, contact: ContactModel, what: str):
     """``result`` must come from a modeled-contact problem with as many elements."""
     n = result.settings.get("contact_elements")
@@ -2826,12 +2836,7 @@ def _verify_with_contact(model, data: GaitData, tracking: TrackingResult, contac
     """
     model = model if isinstance(model, TorqueDrivenModel) else \
         TorqueDrivenModel(model, data.load_bodies)
-    contact = _as_contact_model(model, contact)
-    _check_contact_result(tracking, contact, "tracking")
-    s = tracking.settings
-    N = int(s["mesh_intervals"])
-    if tracking.coordinate_names != model.free:
-        raise DataError("the tracking result was made with other free coordinates")
+    contact, s, N = _contact_start(model, tracking, contact, "tracking")
     lo, hi = final_time_bounds
     if not 0 < lo <= final_time_guess <= hi:
         raise SettingsError(f"final_time_guess {final_time_guess} must lie within "
@@ -3009,12 +3014,7 @@ def _design_with_contact(model, data: GaitData, reference: TrackingResult, conta
         TorqueDrivenModel(model, data.load_bodies)
     _check_design_inputs(model, torque_limits, muscles, strength, strength_bounds,
                          activation_effort_error, assistive_torques)
-    contact = _as_contact_model(model, contact)
-    _check_contact_result(reference, contact, "reference")
-    s = reference.settings
-    N = int(s["mesh_intervals"])
-    if reference.coordinate_names != model.free:
-        raise DataError("the reference result was made with other free coordinates")
+    contact, s, N = _contact_start(model, reference, contact, "reference")
     exp = _experimental(model, data, N, s["contact_threshold"])
     errors = {key: s.get(key, DEFAULTS[key]) for key in ("moment_error", "force_error",
                                                           "free_moment_error", "jerk_error")}
