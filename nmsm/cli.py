@@ -1,6 +1,8 @@
 """The ``nmsm`` command.
 
-    nmsm book [--no-execute]          execute every chapter and build the HTML book
+    nmsm book [--jobs N] [--no-execute]
+                                      execute every chapter (N kernels at once, default
+                                      all cores) and build the HTML book
     nmsm template PHASE               print a commented settings file for PHASE
     nmsm PHASE settings.toml          run PHASE with those settings
                                       (optimal control: track, verify, design; tracking = track)
@@ -15,9 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 from .errors import NmsmError
@@ -36,8 +36,6 @@ PHASES = {
     "verify": "nmsm.ocp",
     "design": "nmsm.ocp",
 }
-
-REPO = Path(__file__).resolve().parent.parent
 
 
 def available_phases() -> dict:
@@ -71,78 +69,23 @@ def _phase(name: str):
     return phases[name]
 
 
-def _generated_book_config(execute: bool) -> Path:
-    """``book/_config.yml`` plus what only a build knows: a local MathJax, execution mode.
-
-    MathJax comes from the ``jupyter-server-mathjax`` package (MathJax 2.7 with its fonts)
-    and is copied next to the pages, so equations render without a network connection.
-    """
-    import shutil
-
-    import yaml
-
-    build = REPO / "book" / "_build"
-    build.mkdir(parents=True, exist_ok=True)
-    config = yaml.safe_load((REPO / "book" / "_config.yml").read_text())
-    if not execute:
-        config.setdefault("execute", {})["execute_notebooks"] = "off"
+def _book_options(rest: list) -> dict:
+    """``nmsm book`` options: ``--jobs N`` (kernels at once), ``--no-execute``."""
+    parser = argparse.ArgumentParser(prog="nmsm book", description="execute every chapter "
+                                     "and build the HTML book (book/_build/html)")
+    parser.add_argument("--jobs", "-j", type=int, default=None,
+                        help="chapters executed at once (default: all cores)")
+    parser.add_argument("--no-execute", action="store_true",
+                        help="render the notebooks as stored, without executing them")
     try:
-        import jupyter_server_mathjax
-    except ImportError:
-        print("jupyter-server-mathjax not installed: equations need MathJax from the web")
-    else:
-        source = Path(jupyter_server_mathjax.__file__).parent / "static"
-        static = build / "_local_static"
-        target = static / "mathjax"
-        if not (target / "MathJax.js").is_file():
-            shutil.rmtree(target, ignore_errors=True)
-            shutil.copytree(source, target)
-        sphinx_config = config.setdefault("sphinx", {}).setdefault("config", {})
-        sphinx_config["mathjax_path"] = "mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML-full"
-        # MathJax 2 configuration equivalent to the MathJax 3 one Jupyter Book uses
-        # (myst-nb marks notebook sections tex2jax_ignore and each formula "math")
-        sphinx_config["mathjax3_config"] = None
-        sphinx_config["mathjax2_config"] = {
-            "tex2jax": {
-                "inlineMath": [["\\(", "\\)"]],
-                "displayMath": [["\\[", "\\]"]],
-                "processEscapes": True,
-                "processClass": "tex2jax_process|mathjax_process|math|output_area",
-                "ignoreClass": "tex2jax_ignore|mathjax_ignore",
-            },
-            "messageStyle": "none",
-        }
-        sphinx_config["html_static_path"] = [str(static)]
-    path = build / "_config_generated.yml"
-    path.write_text(yaml.safe_dump(config, sort_keys=False))
-    return path
-
-
-def build_book(execute: bool = True) -> Path:
-    """Build the Jupyter Book (chapters executed) into ``book/_build/html``; return index."""
-    import os
-
-    cmd = [
-        sys.executable, "-c",
-        "import sys; from jupyter_book.cli.main import main; sys.exit(main())",
-        "build", str(REPO),
-        "--config", str(REPO / "book" / "_config.yml"),
-        "--toc", str(REPO / "book" / "_toc.yml"),
-        "--path-output", str(REPO / "book"),
-        "-W", "-n", "--keep-going",
-    ]
-    env = dict(os.environ, NMSM_NO_PROGRESS="1")
-    config = _generated_book_config(execute)
-    cmd[cmd.index("--config") + 1] = str(config)
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=REPO, env=env)
-    elapsed = time.perf_counter() - t0
-    index = REPO / "book" / "_build" / "html" / "index.html"
-    print(f"book build took {elapsed:.0f} s")
-    if proc.returncode != 0:
-        raise NmsmError(f"the book build failed (exit code {proc.returncode}); see the log above")
-    print(f"book: {index}")
-    return index
+        args = parser.parse_args(rest)
+    except SystemExit as exc:
+        if exc.code == 0:
+            raise
+        raise NmsmError("usage: nmsm book [--jobs N] [--no-execute]") from None
+    if args.jobs is not None and args.jobs < 1:
+        raise NmsmError(f"nmsm book: --jobs must be at least 1 (got {args.jobs})")
+    return dict(execute=not args.no_execute, jobs=args.jobs)
 
 
 def main(argv=None) -> int:
@@ -158,7 +101,9 @@ def main(argv=None) -> int:
     rest = argv[1:]
     try:
         if args.command == "book":
-            build_book(execute="--no-execute" not in rest)
+            from .book import build_book
+
+            build_book(**_book_options(rest))
         elif args.command == "phases":
             for name, mod in available_phases().items():
                 print(f"{name:12s} {mod.__name__}")

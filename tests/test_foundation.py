@@ -172,30 +172,3 @@ def test_worker_errors_keep_their_type_and_unknown_tasks_raise():
         opensim_bridge.call("no_such_task")
     # the worker survives errors
     assert len(opensim_bridge.call("model_info", str(REDUCED))["muscles"]) == 9
-
-
-def test_book_build_fails_when_a_notebook_cell_raises(tmp_path):
-    """The book build that CI runs (same generated config) stops on a failing cell."""
-    import subprocess
-
-    import nbformat
-
-    (tmp_path / "notebooks").mkdir()
-    (tmp_path / "book").mkdir()
-    nb = nbformat.v4.new_notebook()
-    nb.cells = [nbformat.v4.new_markdown_cell("# A failing chapter"),
-                nbformat.v4.new_code_cell("raise RuntimeError('cell failed on purpose')")]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
-                                 "language": "python"}
-    nbformat.write(nb, tmp_path / "notebooks" / "fail.ipynb")
-    (tmp_path / "book" / "intro.md").write_text("# Intro\n")
-    (tmp_path / "book" / "_toc.yml").write_text(
-        "format: jb-book\nroot: book/intro\nchapters:\n  - file: notebooks/fail\n")
-    config = cli._generated_book_config(execute=True)
-    out = subprocess.run(
-        [sys.executable, "-c", "import sys; from jupyter_book.cli.main import main; sys.exit(main())",
-         "build", str(tmp_path), "--config", str(config), "--toc", str(tmp_path / "book" / "_toc.yml"),
-         "--path-output", str(tmp_path / "book"), "-W", "-n", "--keep-going"],
-        capture_output=True, text=True, timeout=300)
-    assert out.returncode != 0
-    assert "fail.ipynb" in out.stdout + out.stderr

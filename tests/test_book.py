@@ -1,0 +1,110 @@
+"""The book build: chapters executed in parallel, rendered from their stored outputs."""
+import json
+import shutil
+
+import nbformat
+import pytest
+
+from nmsm import book, cli
+from nmsm.errors import NmsmError
+
+
+def _notebook(cells):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_markdown_cell("# A chapter")] + \
+        [nbformat.v4.new_code_cell(c) for c in cells]
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
+                                 "language": "python"}
+    return nb
+
+
+def _tiny_book(root, chapters: dict):
+    """A book at ``root`` with the project's config and the notebooks ``{stem: cells}``."""
+    (root / "notebooks").mkdir()
+    (root / "book").mkdir()
+    shutil.copy(book.REPO / "book" / "_config.yml", root / "book" / "_config.yml")
+    (root / "book" / "intro.md").write_text("# Intro\n")
+    toc = "format: jb-book\nroot: book/intro\nchapters:\n" + \
+        "".join(f"  - file: notebooks/{stem}\n" for stem in chapters)
+    (root / "book" / "_toc.yml").write_text(toc)
+    for stem, cells in chapters.items():
+        nbformat.write(_notebook(cells), root / "notebooks" / f"{stem}.ipynb")
+
+
+# each chapter records when its kernel ran and in which folder, then computes a number
+TIMED = ["import os, time\nstart = time.time()\ntime.sleep(4)\nend = time.time()",
+         "import matplotlib.pyplot as plt\nplt.plot([0, 1], [1, 0]);",   # no %matplotlib
+         "print('cwd', os.path.basename(os.getcwd()))\nprint('interval', start, end)",
+         "print('answer', sum(i * i for i in range(10)))"]
+
+
+def _outputs(path):
+    nb = nbformat.read(path, as_version=4)
+    return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                   for o in c.get("outputs", []))
+
+
+def test_chapters_run_in_parallel_and_the_book_renders_their_outputs(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPLBACKEND", "Agg")   # as in CI: figures must still reach the pages
+    _tiny_book(tmp_path, {"01_a": TIMED, "02_b": TIMED})
+    index = book.build_book(jobs=2, root=tmp_path)
+    assert index.is_file()
+    intervals = []
+    for stem in ("01_a", "02_b"):
+        text = _outputs(tmp_path / "book" / "_build" / "_executed" / "notebooks" /
+                        f"{stem}.ipynb")
+        assert "cwd notebooks" in text and "answer 285" in text
+        start, end = (float(v) for v in text.split("interval")[1].split()[:2])
+        intervals.append((start, end))
+        page = (tmp_path / "book" / "_build" / "html" / "notebooks" / f"{stem}.html").read_text()
+        assert "answer 285" in page                     # rendered from the executed outputs
+        nb = nbformat.read(tmp_path / "book" / "_build" / "_executed" / "notebooks" /
+                           f"{stem}.ipynb", as_version=4)
+        assert any("image/png" in o.get("data", {}) for c in nb.cells
+                   for o in c.get("outputs", []))       # the figure is in the notebook
+        assert "<img" in page                           # and on the page
+    (s1, e1), (s2, e2) = intervals
+    assert max(s1, s2) < min(e1, e2)                    # the two kernels overlapped
+    record = json.loads((tmp_path / "book" / "_build" / "chapter_times.json").read_text())
+    assert record["jobs"] == 2 and set(record["chapters"]) == {"01_a", "02_b"}
+    assert all(v >= 4.0 for v in record["chapters"].values())
+    assert record["loop_seconds"] > 0
+    # the stored notebooks stay without outputs
+    assert _outputs(tmp_path / "notebooks" / "01_a.ipynb") == ""
+
+
+def test_a_failing_cell_fails_the_build_naming_the_chapter(tmp_path):
+    _tiny_book(tmp_path, {"01_ok": ["x = 1"],
+                          "02_fail": ["raise RuntimeError('cell failed on purpose')"]})
+    with pytest.raises(NmsmError, match=r"02_fail\.ipynb.*(\n|.)*cell failed on purpose"):
+        book.build_book(jobs=2, root=tmp_path)
+    assert not (tmp_path / "book" / "_build" / "html" / "index.html").exists()
+
+
+def test_longest_first_schedule_and_estimate():
+    order, makespan = book.schedule({"a": 5, "b": 4, "c": 3, "d": 3, "e": 3}, jobs=2)
+    assert order == ["a", "b", "c", "d", "e"]
+    assert makespan == 10                     # a+d = 8, b+c+e = 10 (longest-first, greedy)
+    assert book.schedule({"a": 5, "b": 4}, jobs=1)[1] == 9
+    reference = dict(loop_seconds=1.0, chapters={"x": 60.0, "y": 30.0, "z": 20.0},
+                     render_seconds=10.0)
+    # twice as slow a machine: 120 | 60 + 40 on two kernels, plus 20 s rendering
+    assert book.estimate_seconds(reference, 2.0, 2) == pytest.approx(140.0)
+    assert book.estimate_seconds(reference, 2.0, 1) == pytest.approx(240.0)
+    assert book.estimate_seconds(reference, 1.0, 2, chapters=["y", "z"]) == pytest.approx(40.0)
+
+
+def test_reference_times_file_of_the_repository_lists_every_chapter():
+    reference = book.reference_times()
+    chapters = [p.stem for p in book.chapter_paths()]
+    assert reference is not None and sorted(reference["chapters"]) == sorted(chapters)
+    assert reference["loop_seconds"] > 0 and all(v > 0 for v in reference["chapters"].values())
+
+
+def test_book_command_line_options(capsys):
+    assert cli.main(["book", "--jobs", "0"]) == 1
+    assert "--jobs must be at least 1" in capsys.readouterr().err
+    assert cli.main(["book", "--jobs", "two"]) == 1
+    assert "usage: nmsm book" in capsys.readouterr().err
+    assert cli._book_options(["-j", "3", "--no-execute"]) == dict(execute=False, jobs=3)
+    assert cli._book_options([]) == dict(execute=True, jobs=None)
