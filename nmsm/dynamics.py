@@ -116,6 +116,27 @@ def _spline(x_knots, y_knots, x):
     return ca.if_else(x < xk[0], yk[0] + (x - xk[0]) * b[0], value)
 
 
+def spline_columns(x_knots, y_columns, x):
+    """CasADi natural cubic splines through each column of ``y_columns`` (n_knots, k) at one
+    scalar ``x``: a (k, 1) expression. Column by column the same pieces as the OpenSim
+    spline of :func:`function_expression` (linear extrapolation outside the knots), built
+    with one segment selection shared by all columns (hand-written: its argument is a
+    CasADi symbol)."""
+    xk = np.asarray(x_knots, dtype=float)
+    y = np.asarray(y_columns, dtype=float)
+    if y.shape[1] == 0:
+        return ca.SX(0, 1)
+    coefficients = [_cubic_spline_coefficients(xk, y[:, j]) for j in range(y.shape[1])]
+    b, c, d = (np.column_stack([cf[i] for cf in coefficients]) for i in range(3))
+    n = len(xk)
+    value = ca.DM(y[n - 1]) + (x - xk[n - 1]) * ca.DM(b[n - 1])
+    for k in range(n - 2, -1, -1):
+        t = x - xk[k]
+        piece = ca.DM(y[k]) + t * (ca.DM(b[k]) + t * (ca.DM(c[k]) + t * ca.DM(d[k])))
+        value = ca.if_else(x <= xk[k + 1], piece, value)
+    return ca.if_else(x < xk[0], ca.DM(y[0]) + (x - xk[0]) * ca.DM(b[0]), value)
+
+
 def function_expression(spec, args):
     """CasADi expression of an OpenSim Function described by a plain dict."""
     kind = spec["type"]

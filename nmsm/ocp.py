@@ -990,13 +990,11 @@ def _time_based_target(values, final_time):
     n = values.shape[0] - 1
     t = np.linspace(0.0, final_time, n + 1)
 
+    x = ca.SX.sym("t")
+    spline = ca.Function("spline", [x], [dynamics.spline_columns(t, values, x)])
+
     def evaluate(h):
-        rows = []
-        for column in values.T:
-            spec = {"type": "NaturalCubicSpline", "x": t, "y": column}
-            rows.append(ca.horzcat(*[dynamics.function_expression(spec, [k * h])
-                                     for k in range(n + 1)]))
-        return ca.vertcat(*rows)
+        return ca.horzcat(*[spline(k * h) for k in range(n + 1)])
 
     return evaluate
 

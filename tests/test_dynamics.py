@@ -160,6 +160,29 @@ def test_custom_joint_functions_match_opensim():
                                    rtol=1e-12, atol=1e-12)
 
 
+def test_spline_columns_equal_the_opensim_spline_of_each_column():
+    """Several splines sharing their knots (the verification's time-based targets): value
+    and two derivatives equal, to the bit, the per-column spline tested against OpenSim
+    above, inside, on and beyond the knots."""
+    rng = np.random.default_rng(3)
+    knots = np.cumsum(rng.uniform(0.02, 0.08, 12))
+    y = rng.normal(size=(12, 5))
+    s = ca.SX.sym("s")
+    vec = dynamics.spline_columns(knots, y, s)
+    d1 = ca.jacobian(vec, s)
+    f = ca.Function("f", [s], [vec, d1, ca.jacobian(d1, s)])
+    x = np.concatenate([np.linspace(knots[0] - 0.1, knots[-1] + 0.1, 53), knots])
+    for j in range(y.shape[1]):
+        expr = dynamics.function_expression({"type": "NaturalCubicSpline", "x": knots,
+                                             "y": y[:, j]}, [s])
+        e1 = ca.jacobian(expr, s)
+        g = ca.Function("g", [s], [expr, e1, ca.jacobian(e1, s)])
+        for xi in x:
+            ours = [float(v[j]) for v in f(xi)]
+            assert ours == [float(v) for v in g(xi)]
+    assert dynamics.spline_columns(knots, np.zeros((12, 0)), s).shape == (0, 1)
+
+
 # ------------------------------------------------------------------ gait cycle: ID tool
 @pytest.mark.parametrize("cutoff", [-1.0, 6.0])
 def test_gait_cycle_matches_inverse_dynamics_tool(cutoff):
