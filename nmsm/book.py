@@ -249,6 +249,9 @@ def build_book(execute: bool = True, jobs: int | None = None, root: Path = REPO,
     # figures go into the notebook: a non-interactive backend inherited from the shell
     # (MPLBACKEND=Agg in CI) would stop the kernels from showing any figure
     os.environ["MPLBACKEND"] = "module://matplotlib_inline.backend_inline"
+    # set-ups several chapters share (the sample GCP grids, the sample muscles) are
+    # computed once per build and loaded by the next chapter (nmsm.cache)
+    os.environ.setdefault("NMSM_CACHE_DIR", str(build / "cache"))
     executed = build / "_executed"
     shutil.rmtree(executed, ignore_errors=True)
     times = {}

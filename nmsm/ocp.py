@@ -534,13 +534,23 @@ def sample_foot_contact(model=None, quick=True, results_dir=None, show_progress=
     folders go to ``<results_dir>/gcp_left`` and ``gcp_right``. Returns [left GCPResult,
     right GCPResult].
     """
-    import tempfile
-
-    from . import gcp
+    from .cache import cached
     from .datasets import uf_subject_3
 
     root = uf_subject_3()
     model = root / "models" / "UF_Subject_3_Scaled.osim" if model is None else Path(model)
+    if results_dir is not None:      # results folders are written: always computed
+        return _sample_foot_contact(root, model, quick, results_dir, show_progress)
+    return cached("sample_foot_contact", {"quick": bool(quick)},
+                  lambda: _sample_foot_contact(root, model, quick, None, show_progress),
+                  files=[root, model])
+
+
+def _sample_foot_contact(root, model, quick, results_dir, show_progress) -> list:
+    import tempfile
+
+    from . import gcp
+
     tm = TorqueDrivenModel(model)
     ik = io.read_storage(root / "preprocessed" / "IKData" / "gait_1.sto", model=str(model),
                          to_radians=True)
@@ -728,13 +738,23 @@ def sample_muscle_actuation(n_synergies=3, n_samples=600, max_degree=4, show_pro
     around gait_1, and the calibrated parameters and the ``n_synergies`` (3 or 4) synergy vectors
     of the reference NCP (``reference_results/ncp/NCPResultsV1`` or ``V2``). Returns
     (MuscleActuation, its synergy activations as a DataFrame indexed by time)."""
-    from . import ncp
+    from .cache import cached
     from .datasets import uf_subject_3
-    from .surrogate import fit_surrogate
 
     if n_synergies not in (3, 4):
         raise SettingsError(f"the sample NCP results have 3 or 4 synergies, not {n_synergies}")
     root = uf_subject_3()
+    return cached("sample_muscle_actuation",
+                  {"n_synergies": int(n_synergies), "n_samples": int(n_samples),
+                   "max_degree": int(max_degree)},
+                  lambda: _sample_muscle_actuation(root, n_synergies, n_samples, max_degree,
+                                                   show_progress), files=[root])
+
+
+def _sample_muscle_actuation(root, n_synergies, n_samples, max_degree, show_progress):
+    from . import ncp
+    from .surrogate import fit_surrogate
+
     reference = root / "reference_results" / "ncp" / f"NCPResultsV{n_synergies - 2}"
     data = ncp.sample_data("reference_ncp")
     parameters = ncp.read_osimx_parameters(
