@@ -1948,6 +1948,12 @@ def _verification_synergy_error(model, tracking, muscles, synergy_activation_err
     return synergy_activation_error
 
 
+# stage 1 of the verification weakly tracks its start (the experimental coordinates) with
+# this allowable error (rad or m): without it the fixed-point stage leaves some coordinates
+# (the foot angles) undetermined and IPOPT's first steps blow up from some starts
+_VERIFICATION_START_COORDINATE_ERROR = 0.01
+
+
 def verify(model, data: GaitData, tracking: TrackingResult, *, final_time_guess=1.05,
            final_time_bounds=(0.8, 1.2), control_error=None, jerk_error=None,
            max_iterations=DEFAULTS["max_iterations"], ipopt=None, results_dir=None,
@@ -1994,6 +2000,13 @@ def verify(model, data: GaitData, tracking: TrackingResult, *, final_time_guess=
     anchors) from that solution; the final time may range over
     ``final_time_bounds`` x the tracking's. ``metrics`` report the differences from the
     tracking solution (coordinates, final time).
+
+    Robustness: stage 1 also tracks its start, the experimental coordinates, with an
+    allowable error of 0.01 rad or m (``_VERIFICATION_START_COORDINATE_ERROR``); stage 2,
+    whose solution is the result, does not. Without it IPOPT's first steps in stage 1 blew
+    up from some starts (20 intervals: final_time_guess 0.95, 1.0 and 1.02 hit 150
+    iterations, 1.05 took 19); with it every start tried (0.95 to 1.1, 1e-6 noise)
+    converges in 6-49 + 5 iterations to the same solution.
     """
     if contact is not None:  # modeled foot contact: reactions from the spring grids
         if extra_cost is not None:
@@ -2020,7 +2033,8 @@ def verify(model, data: GaitData, tracking: TrackingResult, *, final_time_guess=
         exp["contact"],
         dict(q=exp["q"], u=exp["u"] / final_time_guess, a=exp["a"] / final_time_guess ** 2,
              tau=exp["tau"], G=exp["G"], jerk=exp["jerk"] / final_time_guess ** 3),
-        None, np.zeros(0), tracking.torques, float(control_error), tracking.ground_reactions,
+        exp["q"], np.full(len(model.free), _VERIFICATION_START_COORDINATE_ERROR),
+        tracking.torques, float(control_error), tracking.ground_reactions,
         np.tile(np.r_[[s["force_error"] / 100] * 3, [s["free_moment_error"] / 100] * 3], nb),
         np.full(len(model.free), float(jerk_error)),
         [forward] if forward else [], dict(ipopt or {}, max_iter=int(max_iterations)),
@@ -2060,6 +2074,7 @@ def verify(model, data: GaitData, tracking: TrackingResult, *, final_time_guess=
                                   G=guess_G, jerk=first["jerk"],
                                   **({"c": first["c"]} if muscles is not None else {})),
                     "grf_target": reactions, "moving_points": True,
+                    "coordinate_target": None,
                     "fixed_start": {c: float(tracking.coordinates[0, model.index[c]])
                                     for c in model.root_translations()},
                     "speed_goal": {forward: float((tracking.coordinates[-1, model.index[forward]]
