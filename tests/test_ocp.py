@@ -258,12 +258,16 @@ def test_full_body_sample_cycle_coarse():
     assert m["experimental_max_residual"] > 10.0
     assert m["periodicity_error_q"] < 1e-6
     # verification: tracking only these controls, free final time, reproduces the solution
-    v = ocp.verify(tm, data, r, max_iterations=150, show_progress=False)
-    assert v.solver["success"]
-    assert v.metrics["final_time_error_percent"] < 1.0
-    diff = np.abs(v.coordinates - r.coordinates)
-    assert np.degrees(diff[:, tm.rotational]).max() < 1.0
-    assert diff[:, ~tm.rotational].max() < 0.01
+    # from two starts (final time guesses on either side of the tracking's; before stage 1
+    # tracked its start, 0.95 and 1.0 hit the iteration cap while 1.05 converged)
+    for guess in (1.05, 0.95):
+        v = ocp.verify(tm, data, r, final_time_guess=guess, max_iterations=150,
+                       show_progress=False)
+        assert v.solver["success"]
+        assert v.metrics["final_time_error_percent"] < 1.0
+        diff = np.abs(v.coordinates - r.coordinates)
+        assert np.degrees(diff[:, tm.rotational]).max() < 1.0
+        assert diff[:, ~tm.rotational].max() < 0.01
 
 
 def test_design_with_a_weakened_actuator_obeys_its_limit_and_opensim(tracked, cycle):
