@@ -2004,8 +2004,8 @@ def verify(model, data: GaitData, tracking: TrackingResult, *, final_time_guess=
     Robustness: stage 1 also tracks its start, the experimental coordinates, with an
     allowable error of 0.01 rad or m (``_VERIFICATION_START_COORDINATE_ERROR``); stage 2,
     whose solution is the result, does not. Without it IPOPT's first steps in stage 1 blew
-    up from some starts (20 intervals: final_time_guess 0.95, 1.0 and 1.02 hit 150
-    iterations, 1.05 took 19); with it every start tried (0.95 to 1.1, 1e-6 noise)
+    up from some starts (20 intervals: final_time_guess 0.95 and 1.0 hit 150 iterations,
+    1.02 was diverging after 89, 1.05 took 19); with it every start tried (0.95 to 1.1, 1e-6 noise)
     converges in 6-49 + 5 iterations to the same solution.
     """
     if contact is not None:  # modeled foot contact: reactions from the spring grids
