@@ -3,7 +3,8 @@
 ``nmsm book`` runs :func:`build_book`:
 
 1. every chapter listed in ``book/_toc.yml`` is executed by its own Jupyter kernel
-   (nbclient), ``jobs`` at a time (default: all cores), longest first, in the
+   (nbclient, one process per chapter), ``jobs`` at a time (default: all cores),
+   longest first, in the
    ``notebooks/`` folder as working directory, exactly as Jupyter Book would run it;
    a failing cell stops the build with the chapter and the cell's error named;
 2. the executed notebooks are copied with the book's pages into a staging folder
@@ -110,21 +111,60 @@ def estimate_seconds(reference: dict, loop_seconds: float, jobs: int,
     return schedule(times, jobs)[1] + reference["render_seconds"] * scale
 
 
-def execute_notebooks(paths: list[Path], out_dir: Path, jobs: int | None = None,
-                      timeout: int = 900, order_hint: dict | None = None,
-                      budget: float | None = None, log=print) -> dict:
-    """Execute ``paths`` (notebooks) with ``jobs`` kernels at once; write each executed
-    notebook to ``out_dir/<its folder name>/<file>``; return ``{stem: seconds}``.
-
-    Working directory of each kernel: the notebook's own folder. ``order_hint`` (``{stem:
-    seconds}``) orders the work longest first. A cell error stops scheduling further
-    chapters and raises :class:`NmsmError` naming the chapter and the error; the partly
-    executed notebook is still written for inspection.
-    """
+def execute_notebook(path, target, timeout: int = 900) -> float:
+    """Execute one notebook with its own kernel (working directory: its folder) and write
+    the executed copy to ``target``, also when a cell fails; return the seconds it took.
+    Raises :class:`NmsmError` with the failing cell's error."""
     import nbformat
     from nbclient import NotebookClient
     from nbclient.exceptions import CellExecutionError, CellTimeoutError
 
+    path, target = Path(path), Path(target)
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                            resources={"metadata": {"path": str(path.parent)}})
+    t0 = time.perf_counter()
+    error = None
+    try:
+        client.execute()
+    except (CellExecutionError, CellTimeoutError) as exc:
+        error = exc
+    target.parent.mkdir(parents=True, exist_ok=True)
+    nbformat.write(nb, target)
+    if error is not None:
+        raise NmsmError(f"chapter {path.name} failed to execute:\n{error}")
+    return time.perf_counter() - t0
+
+
+def _execute_in_process(path: Path, target: Path, timeout: int) -> tuple[float, str | None]:
+    """:func:`execute_notebook` in a fresh interpreter (one process per chapter: kernels
+    and their clients never share a process); returns (seconds, error message or None)."""
+    code = ("import sys\nfrom nmsm.book import execute_notebook\nfrom nmsm.errors import NmsmError\n"
+            "try:\n    print(execute_notebook(sys.argv[1], sys.argv[2], int(sys.argv[3])))\n"
+            "except NmsmError as exc:\n    sys.stderr.write(str(exc))\n    sys.exit(3)\n")
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", code, str(path), str(target), str(timeout)],
+                          capture_output=True, text=True)
+    elapsed = time.perf_counter() - t0
+    if proc.returncode == 0:
+        return float(proc.stdout.strip().splitlines()[-1]), None
+    message = proc.stderr.strip() if proc.returncode == 3 else \
+        f"chapter {path.name}: the executing process ended with code {proc.returncode}:\n" \
+        f"{proc.stderr.strip()[-3000:]}"
+    return elapsed, message
+
+
+def execute_notebooks(paths: list[Path], out_dir: Path, jobs: int | None = None,
+                      timeout: int = 900, order_hint: dict | None = None,
+                      budget: float | None = None, log=print) -> dict:
+    """Execute ``paths`` (notebooks), ``jobs`` at once, each in its own process and kernel;
+    write each executed notebook to ``out_dir/<its folder name>/<file>``; return
+    ``{stem: seconds}``.
+
+    ``order_hint`` (``{stem: seconds}``) orders the work longest first. A cell error stops
+    scheduling further chapters and raises :class:`NmsmError` naming the chapter and the
+    error; the partly executed notebook is still written for inspection.
+    """
     jobs = max(1, int(jobs or os.cpu_count() or 1))
     hint = order_hint or {}
     paths = sorted(paths, key=lambda p: (-hint.get(p.stem, 0.0), paths.index(p)))
@@ -135,38 +175,25 @@ def execute_notebooks(paths: list[Path], out_dir: Path, jobs: int | None = None,
 
     def run(path: Path):
         if stop.is_set():
-            return path, None
-        nb = nbformat.read(path, as_version=4)
-        client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                                resources={"metadata": {"path": str(path.parent)}})
-        t0 = time.perf_counter()
-        error = None
-        try:
-            client.execute()
-        except (CellExecutionError, CellTimeoutError) as exc:
-            error = exc
-        elapsed = time.perf_counter() - t0
-        target = out_dir / path.parent.name / path.name
-        target.parent.mkdir(parents=True, exist_ok=True)
-        nbformat.write(nb, target)
+            return
+        elapsed, error = _execute_in_process(path, out_dir / path.parent.name / path.name,
+                                             timeout)
         with lock:
             if error is not None:
                 stop.set()
-                failures.append((path, error))
+                failures.append(error)
                 log(f"chapter {path.stem}: FAILED after {elapsed:.0f} s")
             else:
                 times[path.stem] = elapsed
                 over = "" if budget is None or elapsed <= budget else \
                     f"  (over its budget of {budget:.0f} s)"
                 log(f"chapter {path.stem}: {elapsed:.0f} s{over}")
-        return path, elapsed
 
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
+    with ThreadPoolExecutor(max_workers=jobs) as pool:   # threads only wait for processes
         for future in as_completed([pool.submit(run, p) for p in paths]):
             future.result()
     if failures:
-        path, error = failures[0]
-        raise NmsmError(f"chapter {path.name} failed to execute:\n{error}")
+        raise NmsmError(failures[0])
     return times
 
 
