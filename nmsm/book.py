@@ -123,6 +123,12 @@ def execute_notebook(path, target, timeout: int = 900) -> float:
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}})
+    # no mimic of the Output widget: nbclient's mimic answers the kernel on the shell
+    # channel while it waits there for the cell's reply, and with figures shown inside
+    # `interact` that reply was sometimes never seen (the chapter hung, its kernel idle);
+    # without it a widget's outputs stay in the cell's outputs, so the static page shows
+    # the figure a live control would draw
+    client.widget_registry = {}
     t0 = time.perf_counter()
     error = None
     try:

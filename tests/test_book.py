@@ -34,6 +34,9 @@ def _tiny_book(root, chapters: dict):
 # each chapter records when its kernel ran and in which folder, then computes a number
 TIMED = ["import os, time\nstart = time.time()\ntime.sleep(4)\nend = time.time()",
          "import matplotlib.pyplot as plt\nplt.plot([0, 1], [1, 0]);",   # no %matplotlib
+         "from ipywidgets import interact\n"
+         "def draw(k=2):\n    plt.figure(); plt.plot([0, k]); plt.show()\n"
+         "interact(draw, k=(1, 5));",
          "print('cwd', os.path.basename(os.getcwd()))\nprint('interval', start, end)",
          "print('answer', sum(i * i for i in range(10)))"]
 
@@ -62,6 +65,8 @@ def test_chapters_run_in_parallel_and_the_book_renders_their_outputs(tmp_path, m
                            f"{stem}.ipynb", as_version=4)
         assert any("image/png" in o.get("data", {}) for c in nb.cells
                    for o in c.get("outputs", []))       # the figure is in the notebook
+        widget_cell = next(c for c in nb.cells if "interact(" in c.source)
+        assert any("image/png" in o.get("data", {}) for o in widget_cell.outputs)  # static
         assert "<img" in page                           # and on the page
     (s1, e1), (s2, e2) = intervals
     assert max(s1, s2) < min(e1, e2)                    # the two kernels overlapped
