@@ -111,6 +111,10 @@ def estimate_seconds(reference: dict, loop_seconds: float, jobs: int,
     return schedule(times, jobs)[1] + reference["render_seconds"] * scale
 
 
+class ChapterTimeout(NmsmError):
+    """A cell of a chapter gave no reply within the cell timeout."""
+
+
 def execute_notebook(path, target, timeout: int = 900) -> float:
     """Execute one notebook with its own kernel (working directory: its folder) and write
     the executed copy to ``target``, also when a cell fails; return the seconds it took.
@@ -137,27 +141,38 @@ def execute_notebook(path, target, timeout: int = 900) -> float:
         error = exc
     target.parent.mkdir(parents=True, exist_ok=True)
     nbformat.write(nb, target)
+    if isinstance(error, CellTimeoutError):
+        raise ChapterTimeout(f"chapter {path.name}: a cell gave no reply within {timeout} s:"
+                             f"\n{error}")
     if error is not None:
         raise NmsmError(f"chapter {path.name} failed to execute:\n{error}")
     return time.perf_counter() - t0
 
 
-def _execute_in_process(path: Path, target: Path, timeout: int) -> tuple[float, str | None]:
+#: starts the error message of a chapter's process on its stderr (after kernel warnings)
+MARK = "nmsm-book-error: "
+
+
+def _execute_in_process(path: Path, target: Path, timeout: int) -> tuple[float, str | None,
+                                                                         bool]:
     """:func:`execute_notebook` in a fresh interpreter (one process per chapter: kernels
-    and their clients never share a process); returns (seconds, error message or None)."""
-    code = ("import sys\nfrom nmsm.book import execute_notebook\nfrom nmsm.errors import NmsmError\n"
+    and their clients never share a process); returns (seconds, error message or None,
+    whether the error was a cell timeout)."""
+    code = ("import sys\nfrom nmsm.book import ChapterTimeout, MARK, execute_notebook\n"
+            "from nmsm.errors import NmsmError\n"
             "try:\n    print(execute_notebook(sys.argv[1], sys.argv[2], int(sys.argv[3])))\n"
-            "except NmsmError as exc:\n    sys.stderr.write(str(exc))\n    sys.exit(3)\n")
+            "except NmsmError as exc:\n    sys.stderr.write('\\n' + MARK + str(exc))\n"
+            "    sys.exit(4 if isinstance(exc, ChapterTimeout) else 3)\n")
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", code, str(path), str(target), str(timeout)],
                           capture_output=True, text=True)
     elapsed = time.perf_counter() - t0
     if proc.returncode == 0:
-        return float(proc.stdout.strip().splitlines()[-1]), None
-    message = proc.stderr.strip() if proc.returncode == 3 else \
+        return float(proc.stdout.strip().splitlines()[-1]), None, False
+    message = proc.stderr.split(MARK, 1)[-1].strip() if proc.returncode in (3, 4) else \
         f"chapter {path.name}: the executing process ended with code {proc.returncode}:\n" \
         f"{proc.stderr.strip()[-3000:]}"
-    return elapsed, message
+    return elapsed, message, proc.returncode == 4
 
 
 def execute_notebooks(paths: list[Path], out_dir: Path, jobs: int | None = None,
@@ -169,7 +184,9 @@ def execute_notebooks(paths: list[Path], out_dir: Path, jobs: int | None = None,
 
     ``order_hint`` (``{stem: seconds}``) orders the work longest first. A cell error stops
     scheduling further chapters and raises :class:`NmsmError` naming the chapter and the
-    error; the partly executed notebook is still written for inspection.
+    error; the partly executed notebook is still written for inspection. A chapter whose
+    cell gives no reply within ``timeout`` s is executed once more (logged) before it
+    counts as failed.
     """
     jobs = max(1, int(jobs or os.cpu_count() or 1))
     hint = order_hint or {}
@@ -182,8 +199,15 @@ def execute_notebooks(paths: list[Path], out_dir: Path, jobs: int | None = None,
     def run(path: Path):
         if stop.is_set():
             return
-        elapsed, error = _execute_in_process(path, out_dir / path.parent.name / path.name,
-                                             timeout)
+        target = out_dir / path.parent.name / path.name
+        elapsed, error, timed_out = _execute_in_process(path, target, timeout)
+        if timed_out and not stop.is_set():
+            # a cell without a reply (a lost kernel message, not an error of the chapter):
+            # the chapter runs once more from the start with a new kernel; a second
+            # timeout fails the build
+            log(f"{error.splitlines()[0]} executing the chapter again")
+            again, error, _ = _execute_in_process(path, target, timeout)
+            elapsed += again
         with lock:
             if error is not None:
                 stop.set()

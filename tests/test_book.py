@@ -113,3 +113,21 @@ def test_book_command_line_options(capsys):
     assert "usage: nmsm book" in capsys.readouterr().err
     assert cli._book_options(["-j", "3", "--no-execute"]) == dict(execute=False, jobs=3)
     assert cli._book_options([]) == dict(execute=True, jobs=None)
+
+
+def test_a_cell_without_reply_runs_the_chapter_once_more(tmp_path, capsys):
+    """A cell that gives no reply within the timeout (as a lost kernel message would) is
+    retried once with a new kernel; a second timeout fails the build, naming the chapter."""
+    once = ["import os, time\nfirst = not os.path.exists('marker')\nopen('marker', 'w').close()\n"
+            "time.sleep(8 if first else 0)\nprint('done')"]
+    _tiny_book(tmp_path, {"01_once": once})
+    book.build_book(jobs=1, root=tmp_path, timeout=3)
+    assert "01_once.ipynb: a cell gave no reply within 3 s: executing the chapter again" in \
+        capsys.readouterr().out
+    assert "done" in _outputs(tmp_path / "book" / "_build" / "_executed" / "notebooks" /
+                              "01_once.ipynb")
+    always = tmp_path / "always"
+    always.mkdir()
+    _tiny_book(always, {"01_stuck": ["import time\ntime.sleep(8)"]})
+    with pytest.raises(NmsmError, match="01_stuck.ipynb: a cell gave no reply within 3 s"):
+        book.build_book(jobs=1, root=always, timeout=3)
