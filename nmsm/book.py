@@ -227,9 +227,10 @@ def execute_notebooks(paths: list[Path], out_dir: Path, jobs: int | None = None,
     return times
 
 
-def generated_config(execute: bool, build: Path, config_file: Path) -> Path:
-    """The book's ``_config.yml`` plus what only a build knows: a local MathJax and the
-    execution mode (``execute=False``: render the notebooks' stored outputs).
+def generated_config(build: Path, config_file: Path) -> Path:
+    """The book's ``_config.yml`` plus what only a build knows: a local MathJax, and no
+    execution by Jupyter Book (the chapters were executed before; their stored outputs
+    are rendered).
 
     MathJax comes from the ``jupyter-server-mathjax`` package (MathJax 2.7 with its fonts)
     and is copied next to the pages, so equations render without a network connection.
@@ -238,8 +239,7 @@ def generated_config(execute: bool, build: Path, config_file: Path) -> Path:
 
     build.mkdir(parents=True, exist_ok=True)
     config = yaml.safe_load(Path(config_file).read_text())
-    if not execute:
-        config.setdefault("execute", {})["execute_notebooks"] = "off"
+    config.setdefault("execute", {})["execute_notebooks"] = "off"
     try:
         import jupyter_server_mathjax
     except ImportError:
@@ -335,7 +335,7 @@ def build_book(execute: bool = True, jobs: int | None = None, root: Path = REPO,
         print(f"chapters executed in {t_exec:.0f} s", flush=True)
     stage = build / "_source"
     _stage(root, executed, stage)
-    config = generated_config(False, build, config_file)
+    config = generated_config(build, config_file)
     cmd = [
         sys.executable, "-c",
         "import sys; from jupyter_book.cli.main import main; sys.exit(main())",
