@@ -5,7 +5,8 @@ casadi. Tasks: :func:`model_info`, :func:`coupled_pose`, :func:`marker_positions
 :func:`body_transforms`, :func:`muscle_geometry` (``computeMomentArm``),
 :func:`muscle_lengths_fd` (moment arms by finite differences of path lengths),
 :func:`spanned_coordinates`, :func:`version`. Also the helpers the other task modules
-share: :func:`load` (models cached per path and modification time),
+share: :func:`read_model` (one fresh model), :func:`load` (models cached per path and
+modification time),
 :func:`enforced_couplers`, :func:`pose_setter`, :func:`transform_matrix`, :func:`vec3`. Importing this module switches OpenSim's log file off and its console
 log to warnings.
 
@@ -28,22 +29,40 @@ opensim.Logger.setLevelString("Warn")
 _CACHE: dict = {}
 
 
+def read_model(path, *, quiet=False, prepare=None, initialize=True):
+    """A fresh (uncached) ``(model, state)`` of the .osim file ``path`` (``state`` None
+    without ``initialize``); ModelError naming the file when it is missing or OpenSim
+    cannot read it. ``quiet``: OpenSim logs only errors while reading (mesh files need not
+    be next to a model copy); ``prepare(model)`` runs before ``initSystem``."""
+    path = os.path.abspath(str(path))
+    if not os.path.isfile(path):
+        raise ModelError(f"{path}: model file not found")
+    cwd = os.getcwd()
+    if quiet:
+        opensim.Logger.setLevelString("Error")
+    try:
+        model = opensim.Model(path)
+        if prepare is not None:
+            prepare(model)
+        state = model.initSystem() if initialize else None
+    except Exception as exc:  # OpenSim raises RuntimeError with its own text
+        raise ModelError(f"{path}: OpenSim could not load the model: {exc}") from None
+    finally:
+        os.chdir(cwd)
+        if quiet:
+            opensim.Logger.setLevelString("Warn")
+    return model, state
+
+
 def load(path):
-    """Return ``(model, state)`` for ``path``, loading and initializing it once."""
+    """Return ``(model, state)`` for ``path``, loading and initializing it once (cached per
+    path and modification time)."""
     path = os.path.abspath(str(path))
     if not os.path.isfile(path):
         raise ModelError(f"{path}: model file not found")
     key = (path, os.path.getmtime(path))
     if key not in _CACHE:
-        cwd = os.getcwd()
-        try:
-            model = opensim.Model(path)
-            state = model.initSystem()
-        except Exception as exc:  # OpenSim raises RuntimeError with its own text
-            raise ModelError(f"{path}: OpenSim could not load the model: {exc}") from None
-        finally:
-            os.chdir(cwd)
-        _CACHE[key] = (model, state)
+        _CACHE[key] = read_model(path)
     return _CACHE[key]
 
 

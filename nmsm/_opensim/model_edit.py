@@ -19,27 +19,12 @@ import numpy as np
 import opensim
 
 from ..errors import ModelError, OpenSimError
-from .core import load, transform_matrix, vec3
+from .core import load, read_model, transform_matrix, vec3
 
 opensim.Logger.removeFileSink()
 
 #: Largest allowed difference of the frames compared between models (m; rotation entries).
 FRAME_TOLERANCE = 1e-6
-
-
-def _model(path):
-    path = os.path.abspath(str(path))
-    if not os.path.isfile(path):
-        raise ModelError(f"{path}: model file not found")
-    opensim.Logger.setLevelString("Error")  # mesh files need not be next to the model
-    try:
-        model = opensim.Model(path)
-        state = model.initSystem()
-    except Exception as exc:
-        raise ModelError(f"{path}: OpenSim could not load the model: {exc}") from None
-    finally:
-        opensim.Logger.setLevelString("Warn")
-    return model, state
 
 
 def _joint_between(model, path, parent, child):
@@ -107,8 +92,8 @@ def frame_checks(source_path, generic_path, parent="pelvis", child="torso"):
     them (its frames in both bodies), the bodies' centres of mass. Returns a dict of the
     largest differences (m) and ``ok``; a difference over :data:`FRAME_TOLERANCE` makes
     ``ok`` False."""
-    source, _ = _model(source_path)
-    generic, _ = _model(generic_path)
+    source, _ = read_model(source_path, quiet=True)
+    generic, _ = read_model(generic_path, quiet=True)
     js = _joint_between(source, source_path, parent, child)
     jg = _joint_between(generic, generic_path, parent, child)
     out = {"joint_source": js.getName(), "joint_generic": jg.getName()}
@@ -145,9 +130,9 @@ def transfer_muscles(model_path, source_path, generic_path, muscle_names, out_pa
     "optimal_fiber_length", "tendon_slack_length", "max_isometric_force",
     "pennation_angle_at_optimal", "length_scale"}}}."""
     model_path, out_path = os.path.abspath(str(model_path)), os.path.abspath(str(out_path))
-    source, source_state = _model(source_path)
-    model, _ = _model(model_path)
-    generic, _ = _model(generic_path)
+    source, source_state = read_model(source_path, quiet=True)
+    model, _ = read_model(model_path, quiet=True)
+    generic, _ = read_model(generic_path, quiet=True)
     muscle_names = list(muscle_names)
     existing = [n for n in muscle_names if model.getMuscles().contains(n)]
     if existing:
@@ -234,7 +219,7 @@ def _write(model, out_path, muscle_names):
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 is for secrets, not models
-        check, _ = _model(tmp)
+        check, _ = read_model(tmp, quiet=True)
         lost = [n for n in muscle_names if not check.getMuscles().contains(n)]
         if lost:
             raise OpenSimError(f"{out_path}: muscle(s) {', '.join(lost)} missing on reload")

@@ -13,6 +13,7 @@ import tempfile
 import opensim
 
 from ..errors import ModelError, OpenSimError
+from .core import read_model
 
 opensim.Logger.removeFileSink()
 
@@ -29,9 +30,7 @@ def write_muscle_parameters(model_path, out_path, values):
     """
     model_path = os.path.abspath(str(model_path))
     out_path = os.path.abspath(str(out_path))
-    if not os.path.isfile(model_path):
-        raise ModelError(f"{model_path}: model file not found")
-    model = opensim.Model(model_path)
+    model, _ = read_model(model_path, initialize=False)
     muscles = model.getMuscles()
     for name, entry in values.items():
         index = muscles.getIndex(name)
@@ -56,13 +55,8 @@ def write_muscle_parameters(model_path, out_path, values):
     try:
         # geometry files are looked up next to the model: keep the original mesh folder
         model.printToXML(tmp)
-        # the copy's mesh files are not next to it: silence the missing-geometry warnings
-        opensim.Logger.setLevelString("Error")
-        try:
-            check = opensim.Model(tmp)
-            check.initSystem()
-        finally:
-            opensim.Logger.setLevelString("Warn")
+        # the copy's mesh files are not next to it: no missing-geometry warnings
+        check, _ = read_model(tmp, quiet=True)
         read = muscle_parameters(check, list(values))
         for name, entry in values.items():
             for key, value in entry.items():
@@ -82,14 +76,7 @@ def muscle_parameters(model_or_path, names=None):
     OpenSim reads them (``model_or_path``: an opensim.Model or a path)."""
     model = model_or_path
     if not isinstance(model, opensim.Model):
-        path = os.path.abspath(str(model_or_path))
-        if not os.path.isfile(path):
-            raise ModelError(f"{path}: model file not found")
-        opensim.Logger.setLevelString("Error")  # mesh files may not be next to a copy
-        try:
-            model = opensim.Model(path)
-        finally:
-            opensim.Logger.setLevelString("Warn")
+        model, _ = read_model(model_or_path, quiet=True, initialize=False)
     muscles = model.getMuscles()
     if names is None:
         names = [muscles.get(i).getName() for i in range(muscles.getSize())]

@@ -31,10 +31,16 @@ import numpy as np
 import opensim
 
 from ...errors import DataError, ModelError, OpenSimError
-from ..core import load, transform_matrix, vec3
+from ..core import load, read_model, transform_matrix, vec3
 from .io import read_table
 
 _BARE: dict = {}
+
+
+def _forces_off(model):
+    forces = model.getForceSet()
+    for i in range(forces.getSize()):
+        forces.get(i).set_appliesForce(False)
 
 
 def _bare(path):
@@ -44,14 +50,7 @@ def _bare(path):
         raise ModelError(f"{path}: model file not found")
     key = (path, os.path.getmtime(path))
     if key not in _BARE:
-        try:
-            model = opensim.Model(path)
-            fs = model.getForceSet()
-            for i in range(fs.getSize()):
-                fs.get(i).set_appliesForce(False)
-            state = model.initSystem()
-        except Exception as exc:
-            raise ModelError(f"{path}: OpenSim could not load the model: {exc}") from None
+        model, state = read_model(path, prepare=_forces_off)
         cset = model.getCoordinateSet()
         coords = [cset.get(i) for i in range(cset.getSize())]
         for c in coords:  # values are set exactly as given, locked or not
