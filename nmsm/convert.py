@@ -97,6 +97,17 @@ class _Reader:
             raise SettingsError(f"{self.path}: {self.label(parent)}/{tag}: '{value}' is not "
                                 "a number") from None
 
+    def cost_terms(self, parent, known: dict):
+        """``(kind, term)`` of each cost term of ``parent``'s RCNLCostTermSet whose type is in
+        ``known``, each marked read with its type; the others stay unread (reported)."""
+        terms = self.find(parent, "RCNLCostTermSet")
+        for term in ([] if terms is None else list(terms)):
+            kind = (term.findtext("type") or "").strip()
+            if kind in known:
+                self.used.add(term)
+                self.text(term, "type")
+                yield kind, term
+
     def use_all(self, element, note=None):
         """Mark ``element`` and everything inside it as read (``note``: why)."""
         for e in element.iter():
@@ -245,15 +256,10 @@ MTP_OPTIMIZE = {
 }
 
 
-def _mtp_terms(r: _Reader, term_set, costs: dict):
-    for term in ([] if term_set is None else list(term_set)):
-        kind = (term.findtext("type") or "").strip()
-        if kind not in MTP_COST_TERMS:
-            continue
+def _mtp_terms(r: _Reader, parent, costs: dict):
+    for kind, term in r.cost_terms(parent, MTP_COST_TERMS):
         name, unit = MTP_COST_TERMS[kind]
-        r.used.add(term)
         entry = {"enabled": bool(r.flag(term, "is_enabled", False))}
-        r.text(term, "type")
         error = r.number(term, "max_allowable_error")
         if error is not None:
             entry["allowable_error"] = error * unit
@@ -286,7 +292,7 @@ def _mtp(r: _Reader) -> list:
         out["missing_emg_groups"] = missing
         if r.number(synergy, "number_of_synergies") is not None:
             out["n_synergies"] = int(r.number(synergy, "number_of_synergies"))
-        _mtp_terms(r, r.find(synergy, "RCNLCostTermSet"), costs)
+        _mtp_terms(r, synergy, costs)
     else:
         out["missing_emg_groups"] = []
         if synergy is not None:
@@ -311,7 +317,7 @@ def _mtp(r: _Reader) -> list:
         r.text(task, "index")
         out["optimize"] = {key: bool(r.flag(task, tag)) for tag, key in MTP_OPTIMIZE.items()
                            if task.find(tag) is not None}
-        _mtp_terms(r, r.find(task, "RCNLCostTermSet"), costs)
+        _mtp_terms(r, task, costs)
     for task in ([] if tasks is None else list(tasks)):
         if task not in enabled_tasks:
             r.use_all(task, "disabled task, not converted")
@@ -369,16 +375,11 @@ def _ncp(r: _Reader) -> list:
     if init is not None and not r.flag(init, "is_enabled", False):
         r.use_all(init, "disabled: no muscle-tendon length initialization")
     cost = {}
-    terms = r.find(tool, "RCNLCostTermSet")
-    for term in ([] if terms is None else list(terms)):
-        kind = (term.findtext("type") or "").strip()
-        if kind in NCP_COST_TERMS:
-            r.used.add(term)
-            r.text(term, "type")
-            flag, error = NCP_COST_TERMS[kind]
-            cost[flag] = bool(r.flag(term, "is_enabled", False))
-            if r.number(term, "max_allowable_error") is not None:
-                cost[error] = r.number(term, "max_allowable_error")
+    for kind, term in r.cost_terms(tool, NCP_COST_TERMS):
+        flag, error = NCP_COST_TERMS[kind]
+        cost[flag] = bool(r.flag(term, "is_enabled", False))
+        if r.number(term, "max_allowable_error") is not None:
+            cost[error] = r.number(term, "max_allowable_error")
     if cost:
         out["cost"] = cost
     synergies = r.find(tool, "RCNLSynergySet")
@@ -452,15 +453,10 @@ def _gcp_stage(r: _Reader, task) -> dict:
     rotation = task.find("forcePlateRotation")
     if rotation is not None and (rotation.text or "").strip() == "false":
         r.used.add(rotation)
-    terms = r.find(task, "RCNLCostTermSet")
-    for term in ([] if terms is None else list(terms)):
-        kind = (term.findtext("type") or "").strip()
-        if kind in GCP_COST_TERMS:
-            r.used.add(term)
-            r.text(term, "type")
-            enabled = r.flag(term, "is_enabled", False)
-            error = r.number(term, "max_allowable_error", 0.0)
-            stage[kind] = error if enabled else 0.0
+    for kind, term in r.cost_terms(task, GCP_COST_TERMS):
+        enabled = r.flag(term, "is_enabled", False)
+        error = r.number(term, "max_allowable_error", 0.0)
+        stage[kind] = error if enabled else 0.0
     return stage
 
 
