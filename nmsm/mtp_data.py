@@ -334,14 +334,12 @@ class MTPResult:
             out = folder / name
             write_personalized_model(model_path, out, self.muscles, self.parameters)
             data["personalized_model"] = name
-        results.write_metadata(folder, "mtp", data)
-        return folder
+        return results.write_metadata(folder, "mtp", data)
 
     @classmethod
     def load(cls, folder) -> "MTPResult":
         """Read a result written by :meth:`save` (or a folder with the older
         ``personalization.json``); DataError naming a missing, foreign or corrupt folder."""
-        folder = Path(folder)
         data = results.read_metadata(folder, "mtp", "MTP result")
         frames = {k: results.read_table(folder, f"{k}.sto", "MTP result") for k in (
             "activations", "excitations", "normalized_fiber_lengths", "model_moments",

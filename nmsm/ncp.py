@@ -432,7 +432,7 @@ class NCPResult:
         for key in ("synergy_activations", "activations", "model_moments",
                     "inverse_dynamics_moments", "tracked_activations"):
             write_storage(folder / self.FILES[key], getattr(self, key))
-        results.write_metadata(folder, "ncp", {
+        return results.write_metadata(folder, "ncp", {
             "synergy_labels": list(self.synergy_weights.index),
             "groups": self.groups,
             "nodes": {g: np.asarray(v).tolist() for g, v in self.nodes.items()},
@@ -440,13 +440,11 @@ class NCPResult:
             "settings": self.settings,
             "files": self.FILES,
         })
-        return folder
 
     @classmethod
     def load(cls, folder) -> "NCPResult":
         """Read a result written by :meth:`save` (or a folder with the older
         ``personalization.json``); DataError naming a missing, foreign or corrupt folder."""
-        folder = Path(folder)
         meta = results.read_metadata(folder, "ncp", "NCP result")
         tables = {key: results.read_table(folder, name, "NCP result")
                   for key, name in cls.FILES.items()}
@@ -456,10 +454,6 @@ class NCPResult:
         return cls(groups=meta["groups"],
                    nodes={g: np.asarray(v) for g, v in meta["nodes"].items()},
                    metrics=meta["metrics"], settings=meta.get("settings", {}), **tables)
-
-
-# IPOPT statuses whose iterate counts as a solution
-_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
 def optimize_synergies(data: NCPData, n_synergies: int = 3, n_nodes: int = 21,
@@ -565,7 +559,7 @@ def optimize_synergies(data: NCPData, n_synergies: int = 3, n_nodes: int = 21,
         if logger:
             logger.info("start %d: %s, cost %.6g, %d iterations, %.1f s", r, status, cost,
                         entry["iterations"], entry["seconds"])
-        if status in _SUCCESS and cost < best_cost:
+        if status in ipopt.CONVERGED and cost < best_cost:
             best_x, best_cost = sol.x, cost
         if checkpoint is not None:
             arrays = {} if best_x is None else {"x": best_x}
