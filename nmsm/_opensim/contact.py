@@ -16,8 +16,8 @@ import os
 import numpy as np
 import opensim
 
-from ..errors import ModelError, OpenSimError
-from . import core  # noqa: F401  (its import switches the OpenSim log file off)
+from ..errors import ModelError
+from .core import write_model  # (importing core switches the OpenSim log file off)
 
 _PROPERTIES = ("stiffness", "dissipation", "spring_resting_length", "dynamic_friction",
                "viscous_friction", "latch_velocity")
@@ -92,19 +92,8 @@ def write_contact_model(model_path, out_path, elements, name_prefix="contact"):
         force.connectSocket_station(station)
         model.addForce(force)
     model.finalizeConnections()
-    tmp = out_path + ".tmp.osim"
-    model.printToXML(tmp)
-    opensim.Logger.setLevelString("Error")   # meshes are not next to the copy
-    try:
-        check = opensim.Model(tmp)
-        check.initSystem()
-    except Exception as exc:
-        os.remove(tmp)
-        raise OpenSimError(f"{out_path}: OpenSim cannot load the model with contact "
-                           f"elements: {exc}") from None
-    finally:
-        opensim.Logger.setLevelString("Warn")
-    os.replace(tmp, out_path)
+    with write_model(model, out_path) as check:
+        pass
     n = sum(1 for i in range(check.getForceSet().getSize())
             if check.getForceSet().get(i).getConcreteClassName() == "MeyerFregly2016Force")
     return {"path": out_path, "n_contact_forces": n}

@@ -5,7 +5,7 @@ casadi. Tasks: :func:`model_info`, :func:`coupled_pose`, :func:`marker_positions
 :func:`body_transforms`, :func:`muscle_geometry` (``computeMomentArm``),
 :func:`muscle_lengths_fd` (moment arms by finite differences of path lengths),
 :func:`spanned_coordinates`, :func:`version`. Also the helpers the other task modules
-share: :func:`read_model` (one fresh model), :func:`load` (models cached per path and
+share: :func:`read_model` (one fresh model), :func:`write_model` (atomic, reloaded), :func:`load` (models cached per path and
 modification time),
 :func:`enforced_couplers`, :func:`pose_setter`, :func:`transform_matrix`, :func:`vec3`. Importing this module switches OpenSim's log file off and its console
 log to warnings.
@@ -17,11 +17,12 @@ order, SI units (rad, m). A NaN in the column of a coupled (dependent) coordinat
 from __future__ import annotations
 
 import os
+import tempfile
 
 import numpy as np
 import opensim
 
-from ..errors import DataError, ModelError
+from ..errors import DataError, ModelError, OpenSimError
 
 opensim.Logger.removeFileSink()
 opensim.Logger.setLevelString("Warn")
@@ -52,6 +53,55 @@ def read_model(path, *, quiet=False, prepare=None, initialize=True):
         if quiet:
             opensim.Logger.setLevelString("Warn")
     return model, state
+
+
+def write_model(model, out_path):
+    """Print ``model`` to ``out_path`` atomically, as ``with write_model(model, path) as
+    check:``: the file is written next to ``out_path`` under a temporary name (the
+    permissions of any new file) and reloaded by OpenSim (quietly: meshes need not be next
+    to it) as ``check``; the block inspects ``check`` and raises to refuse; the file is
+    renamed into place when the block ends without an exception and removed otherwise.
+    OpenSimError naming ``out_path`` when the written model does not load."""
+    return _ModelWriter(model, os.path.abspath(str(out_path)))
+
+
+class _ModelWriter:
+    """Context manager behind :func:`write_model`."""
+
+    def __init__(self, model, out_path):
+        self.model, self.out_path = model, out_path
+
+    def __enter__(self):
+        folder = os.path.dirname(self.out_path)
+        os.makedirs(folder, exist_ok=True)
+        fd, self.tmp = tempfile.mkstemp(prefix=".nmsm_", suffix=".osim", dir=folder)
+        os.close(fd)
+        try:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self.tmp, 0o666 & ~umask)  # mkstemp's 0600 is for secrets, not models
+            self.model.printToXML(self.tmp)  # geometry is looked up in the original's folder
+            try:
+                return read_model(self.tmp, quiet=True)[0]
+            except ModelError as exc:
+                raise OpenSimError(f"{self.out_path}: OpenSim cannot load the written model "
+                                   f"({exc})") from None
+        except BaseException:
+            self._remove()
+            raise
+
+    def __exit__(self, kind, value, traceback):
+        if kind is None:
+            os.replace(self.tmp, self.out_path)
+        else:
+            self._remove()
+        return False
+
+    def _remove(self):
+        try:
+            os.remove(self.tmp)
+        except FileNotFoundError:
+            pass
 
 
 def load(path):

@@ -21,7 +21,7 @@ import numpy as np
 import opensim
 
 from ..errors import DataError, ModelError, OpenSimError
-from . import core  # noqa: F401  (its import switches the OpenSim log file off)
+from .core import write_model  # (importing core switches the OpenSim log file off)
 
 
 def _geometry_path(model_path):
@@ -222,15 +222,8 @@ def write_personalized_model(path, out_path, joint_frames=None, marker_locations
     model.finalizeConnections()
     model.initSystem()
     out_path = os.path.abspath(str(out_path))
-    tmp = out_path + ".tmp.osim"
-    model.printToXML(tmp)
-    try:
-        check = opensim.Model(tmp)
-        check.initSystem()
-    except Exception as exc:
-        os.remove(tmp)
-        raise OpenSimError(f"{out_path}: the personalized model does not load: {exc}") from None
-    os.replace(tmp, out_path)
+    with write_model(model, out_path) as check:
+        pass
     frames = {}
     for jname in (joint_frames or {}):
         j = check.getJointSet().get(jname)

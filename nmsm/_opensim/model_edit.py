@@ -11,15 +11,13 @@ The oracle of the operating range (OpenSim's rigid-tendon fibre lengths) is
 """
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 
 import numpy as np
 import opensim
 
 from ..errors import ModelError, OpenSimError
-from .core import load, read_model, transform_matrix, vec3
+from .core import load, read_model, transform_matrix, vec3, write_model
 
 opensim.Logger.removeFileSink()
 
@@ -208,26 +206,12 @@ def transfer_muscles(model_path, source_path, generic_path, muscle_names, out_pa
 
 
 def _write(model, out_path, muscle_names):
-    """Print ``model`` to a temporary file next to ``out_path``, reload it, check that the
-    muscles are there, rename it into place."""
-    folder = os.path.dirname(out_path)
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".edit_", suffix=".osim", dir=folder)
-    os.close(fd)
-    try:
-        model.printToXML(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 is for secrets, not models
-        check, _ = read_model(tmp, quiet=True)
+    """Write ``model`` to ``out_path`` atomically, checking on reload that the muscles are
+    there."""
+    with write_model(model, out_path) as check:
         lost = [n for n in muscle_names if not check.getMuscles().contains(n)]
         if lost:
             raise OpenSimError(f"{out_path}: muscle(s) {', '.join(lost)} missing on reload")
-        os.replace(tmp, out_path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
 
 
 def path_points(path, muscle_names):

@@ -6,14 +6,12 @@ them back).
 """
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 
 import opensim
 
 from ..errors import ModelError, OpenSimError
-from .core import read_model
+from .core import read_model, write_model
 
 opensim.Logger.removeFileSink()
 
@@ -48,26 +46,13 @@ def write_muscle_parameters(model_path, out_path, values):
             muscle.setTendonSlackLength(float(entry["tendon_slack_length"]))
         if "max_isometric_force" in entry:
             muscle.setMaxIsometricForce(float(entry["max_isometric_force"]))
-    folder = os.path.dirname(out_path)
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".mtp_", suffix=".osim", dir=folder)
-    os.close(fd)
-    try:
-        # geometry files are looked up next to the model: keep the original mesh folder
-        model.printToXML(tmp)
-        # the copy's mesh files are not next to it: no missing-geometry warnings
-        check, _ = read_model(tmp, quiet=True)
+    with write_model(model, out_path) as check:
         read = muscle_parameters(check, list(values))
         for name, entry in values.items():
             for key, value in entry.items():
                 if abs(read[name][key] - float(value)) > 1e-9 * max(1.0, abs(float(value))):
                     raise OpenSimError(f"{out_path}: muscle '{name}' {key} reads back as "
                                        f"{read[name][key]}, expected {value}")
-        os.replace(tmp, out_path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
     return read
 
 
