@@ -262,18 +262,23 @@ def coupled_pose(path, q):
     return np.array([set_pose(state, row) for row in q])
 
 
+def named_components(path, component_set, names, kind):
+    """The components of an OpenSim set (markers, muscles ...) named ``names`` (all of the
+    set's, in order, when None); ModelError naming the model file and the first unknown
+    name, e.g. "no muscle named 'x'"."""
+    if names is None:
+        return [component_set.get(i) for i in range(component_set.getSize())]
+    for n in names:
+        if not component_set.contains(n):
+            raise ModelError(f"{path}: no {kind} named '{n}'")
+    return [component_set.get(n) for n in names]
+
+
 def marker_positions(path, q, marker_names=None):
     """Marker positions in ground, shape (n_poses, n_markers, 3), metres."""
     model, state = load(path)
     names, set_pose = pose_setter(model)
-    mset = model.getMarkerSet()
-    if marker_names is None:
-        marker_names = [mset.get(i).getName() for i in range(mset.getSize())]
-    markers = []
-    for n in marker_names:
-        if not mset.contains(n):
-            raise ModelError(f"{path}: no marker named '{n}'")
-        markers.append(mset.get(n))
+    markers = named_components(path, model.getMarkerSet(), marker_names, "marker")
     q = np.atleast_2d(np.asarray(q, dtype=float))
     out = np.empty((q.shape[0], len(markers), 3))
     for i, row in enumerate(q):
@@ -335,14 +340,7 @@ def muscle_geometry(path, q, muscle_names=None, coordinate_names=None):
     """
     model, state = load(path)
     names, set_pose = pose_setter(model)
-    mus = model.getMuscles()
-    if muscle_names is None:
-        muscle_names = [mus.get(i).getName() for i in range(mus.getSize())]
-    muscles = []
-    for n in muscle_names:
-        if not mus.contains(n):
-            raise ModelError(f"{path}: no muscle named '{n}'")
-        muscles.append(mus.get(n))
+    muscles = named_components(path, model.getMuscles(), muscle_names, "muscle")
     cset = model.getCoordinateSet()
     coordinate_names = list(coordinate_names or [])
     for n in coordinate_names:

@@ -14,7 +14,7 @@ import numpy as np
 import opensim
 
 from ..errors import ModelError
-from .core import load, pose_setter, transform_matrix, vec3
+from .core import load, named_components, pose_setter, transform_matrix, vec3
 
 #: Geometry classes the viewer can draw without a mesh file
 _PRIMITIVES = {"Sphere", "Brick", "Cylinder", "Ellipsoid", "Cone"}
@@ -142,16 +142,12 @@ def muscle_paths(path, q, muscle_names=None):
     """
     model, state = load(path)
     _, set_pose = pose_setter(model)
-    mus = model.getMuscles()
-    if muscle_names is None:
-        muscle_names = [mus.get(i).getName() for i in range(mus.getSize())]
     paths = []
-    for n in muscle_names:
-        if not mus.contains(n):
-            raise ModelError(f"{path}: no muscle named '{n}'")
-        gp = opensim.GeometryPath.safeDownCast(mus.get(n).getPath())
+    for muscle in named_components(path, model.getMuscles(), muscle_names, "muscle"):
+        gp = opensim.GeometryPath.safeDownCast(muscle.getPath())
         if gp is None:
-            raise ModelError(f"{path}: muscle '{n}' has no GeometryPath (cannot draw it)")
+            raise ModelError(f"{path}: muscle '{muscle.getName()}' has no GeometryPath "
+                             "(cannot draw it)")
         paths.append(gp)
     q = np.atleast_2d(np.asarray(q, dtype=float))
     out = []
