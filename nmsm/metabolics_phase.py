@@ -21,7 +21,9 @@ moments), then evaluates the energy models of :mod:`nmsm.metabolics` (U03, U10, 
 - ``log.txt``.
 
 All inputs are read and checked before anything but the log is written, so a bad input
-leaves no partial results; ``result.json`` is written last. The phase's entry point is
+leaves no partial results; ``result.json`` is written last. The energy-minimizing static
+optimization checkpoints its frame solves (``metabolics_checkpoint.npz``): a killed run
+resumes after the last stored frame. The phase's entry point is
 :func:`run_settings` (``nmsm metabolics``). Units: SI (m, m/s, N, N m, s, kg, J, W, Pa), activations 0-1.
 """
 from __future__ import annotations
@@ -243,7 +245,7 @@ def _muscle_parameters(settings, model, muscles):
 
 
 def _estimate_activations(settings, mode, time, lmt, vmt, arms, params, coordinates, moments,
-                          specific_tension, slow_twitch, log):
+                          specific_tension, slow_twitch, log, checkpoint=None):
     """Static optimization of ``mode``; returns (activations, fibre states or None, record)."""
     from . import metabolics as M
     from . import static_optimization as so
@@ -265,7 +267,8 @@ def _estimate_activations(settings, mode, time, lmt, vmt, arms, params, coordina
             params.max_contraction_velocity, slow_twitch, specific_tension=specific_tension)
         result = so.energy_static_optimization(time, lmt, vmt, arms, moments, params, mp,
                                                settings["energy_model"], coordinates,
-                                               reserve_optimal_moment=r_opt, logger=log)
+                                               reserve_optimal_moment=r_opt, logger=log,
+                                               checkpoint=checkpoint)
         fibres = None
     seconds = _time.perf_counter() - t0
     reserve = np.abs(result.reserve_moment).max(axis=0)
@@ -301,7 +304,7 @@ def run_settings(settings: dict, settings_path=None) -> dict:
     from .io import on_frames, pick_columns, read_table
     from .opensim_bridge import call
     from .results import write_metadata
-    from .runtime import phase_logger
+    from .runtime import Checkpoint, phase_logger
     from .settings import resolve_path, with_defaults
 
     settings = with_defaults(settings, SETTINGS_TEMPLATE, settings_path)
@@ -396,10 +399,12 @@ def run_settings(settings: dict, settings_path=None) -> dict:
     log.info("metabolics: %d muscles (%s), %d frames %.3f-%.3f s, body mass %.2f kg, "
              "distance %.3f m, legs %g", len(muscles), ", ".join(muscles), len(time), time[0],
              time[-1], body_mass, distance, float(settings["legs"]))
+    # the energy-minimizing static optimization (frame by frame) checkpoints its frames
+    checkpoint = Checkpoint(results, "metabolics_checkpoint", log)
     if so_mode:
         activation, fibres, so_record = _estimate_activations(
             settings, so_mode, time, lmt, vmt, arms, params, coordinates, moments,
-            specific_tension, overrides or None, log)
+            specific_tension, overrides or None, log, checkpoint)
     if excitation_path is None:
         excitation = activation
     state = None
@@ -473,6 +478,7 @@ def run_settings(settings: dict, settings_path=None) -> dict:
     _csv(results / "per_muscle_energy.csv", per_muscle)
     _csv(results / "summary.csv", summary)
     write_metadata(results, PHASE, {"models": per_model, "inputs": record})
+    checkpoint.clear()
     log.info("metabolics done in %.1f s: results in %s", _time.perf_counter() - t_start, results)
     return {"summary": summary, "per_muscle": per_muscle, "results": by_model,
             "activations": activation, "excitations": excitation, "time": time,

@@ -545,6 +545,41 @@ def elastic_static_optimization(time, muscle_tendon_length, muscle_tendon_veloci
 
 
 # ------------------------------------------------------------ energy-minimizing activations
+def _checkpoint_interval(default):
+    from .runtime import checkpoint_interval
+
+    return checkpoint_interval(default)
+
+
+def _energy_signature(model, *arrays_and_options) -> str:
+    """A digest of everything an energy static optimization's frame solves depend on (a
+    checkpoint of other inputs is not resumed)."""
+    import hashlib
+    import json
+
+    h = hashlib.sha256(str(model).encode())
+
+    def add(v):
+        if isinstance(v, dict):
+            for key in v:
+                h.update(str(key).encode())
+                add(v[key])
+        elif isinstance(v, muscle.MuscleParameters) or hasattr(v, "__dataclass_fields__"):
+            for key in v.__dataclass_fields__:
+                h.update(key.encode())
+                add(getattr(v, key))
+        elif isinstance(v, (list, tuple)) and all(isinstance(x, str) for x in v):
+            h.update(json.dumps(list(v)).encode())
+        else:
+            a = np.ascontiguousarray(np.asarray(v, float))
+            h.update(str(a.shape).encode())
+            h.update(a.tobytes())
+
+    for v in arrays_and_options:
+        add(v)
+    return h.hexdigest()
+
+
 #: Energy models :func:`energy_static_optimization` can minimize (keys of
 #: :data:`nmsm.metabolics.MODELS`), with the smooth form each uses.
 ENERGY_MODELS = ("U03", "U10", "B04")
@@ -607,7 +642,8 @@ def energy_static_optimization(time, muscle_tendon_length, muscle_tendon_velocit
                                metabolic_parameters, model="U10", coordinate_names=None,
                                reserve_optimal_moment=0.01, regularization=1e-4, initial=None,
                                max_iterations=1000, tolerance=1e-8,
-                               logger=None, verbose=False) -> EnergyStaticOptimizationResult:
+                               logger=None, verbose=False,
+                               checkpoint=None) -> EnergyStaticOptimizationResult:
     """Rigid-tendon static optimization that minimizes a metabolic energy model.
 
     Same muscle model, geometry and moment constraint as :func:`static_optimization`
@@ -641,6 +677,10 @@ def energy_static_optimization(time, muscle_tendon_length, muscle_tendon_velocit
     array (frames, muscles) or a dict {label: array}. Raises :class:`SolverError` when
     IPOPT fails from every start at some frame, :class:`DataError` on bad input.
     ``logger`` gets one line per start; ``result.starts`` holds the record of each.
+    ``checkpoint`` (a :class:`nmsm.runtime.Checkpoint`) stores the frame solutions every
+    :func:`nmsm.runtime.checkpoint_interval` (default 20) frames; a run on the same inputs
+    resumes after the last stored frame (the frames are independent, so the result is the
+    uninterrupted run's).
     """
     import time as _time
 
@@ -732,11 +772,38 @@ def energy_static_optimization(time, muscle_tendon_length, muscle_tendon_velocit
     statuses = np.empty((n_starts, n_frames), dtype=object)
     iterations = np.zeros((n_starts, n_frames), dtype=int)
     seconds = np.zeros(n_starts)
+    done = 0  # frame solves finished, start by start
+    signature = _energy_signature(model, t, lmt, vmt, arms, target, params, mp, r_opt,
+                                  regularization, max_iterations, tolerance, starts)
+    if checkpoint is not None:
+        saved = checkpoint.load()
+        if saved is not None and saved[1].get("signature") == signature:
+            arrays, meta = saved
+            done = int(meta["done"])
+            objective_of, solutions = arrays["objective"], arrays["solutions"]
+            iterations, seconds = arrays["iterations"], arrays["seconds"]
+            statuses = arrays["statuses"].astype(object)
+            if logger is not None:
+                logger.info("energy static optimization (%s): resuming from the checkpoint "
+                            "after %d of %d frame solves", model, done, n_starts * n_frames)
+        elif saved is not None and logger is not None:
+            logger.info("energy static optimization: the checkpoint in %s is of other "
+                        "inputs; starting over", checkpoint.folder)
+    every = _checkpoint_interval(20)
+
+    def save_checkpoint(count):
+        checkpoint.save({"objective": objective_of, "solutions": solutions,
+                         "iterations": iterations, "seconds": seconds,
+                         "statuses": np.array([str(x) for x in statuses.ravel()]).reshape(
+                             statuses.shape)}, {"signature": signature, "done": count})
+
     for s_idx, label in enumerate(labels):
+        if done >= (s_idx + 1) * n_frames:
+            continue
         a0 = starts[label]
         r0 = target - b - np.einsum("fcm,fm->fc", a_map, a0)
         start = _time.perf_counter()
-        for k in range(n_frames):
+        for k in range(done - s_idx * n_frames if done > s_idx * n_frames else 0, n_frames):
             sol = ipopt.solve(solver, x0=np.concatenate([a0[k], r0[k]]), p=np.concatenate(
                 [vec(a_map[k]), vec(fixed[k].T)]), lbx=lbx, ubx=ubx, lbg=target[k] - b[k],
                 ubg=target[k] - b[k])
@@ -745,7 +812,11 @@ def energy_static_optimization(time, muscle_tendon_length, muscle_tendon_velocit
             solutions[s_idx, k] = sol.x
             if sol.converged:
                 objective_of[s_idx, k] = sol.objective
-        seconds[s_idx] = _time.perf_counter() - start
+            if checkpoint is not None and (k + 1) % every == 0 and k + 1 < n_frames:
+                save_checkpoint(s_idx * n_frames + k + 1)
+        seconds[s_idx] += _time.perf_counter() - start
+        if checkpoint is not None:
+            save_checkpoint((s_idx + 1) * n_frames)
     failed = ~np.isfinite(objective_of).any(axis=0)
     if failed.any():
         k = int(np.argmax(failed))

@@ -33,15 +33,17 @@ def environment(**extra):
 
 
 def kill_after_checkpoint(phase, settings_path, folder, pattern, rng, max_delay, env,
-                          timeout=300.0, attempts=3) -> float:
+                          timeout=300.0, attempts=3, argv=None) -> float:
     """Start the run, SIGKILL it ``uniform(0, max_delay)`` s after ``folder/pattern``
     appears; return the delay. Repeated (up to ``attempts``) in the rare case that the
-    checkpoint had been cleared by the time of the kill."""
+    checkpoint had been cleared by the time of the kill. ``argv``: another command than
+    ``nmsm PHASE settings_path`` (run in the settings file's folder)."""
     folder = Path(folder)
     log = Path(settings_path).with_suffix(".killed.txt")
     for _ in range(attempts):
         with open(log, "w") as out:
-            proc = subprocess.Popen(command(phase, settings_path), cwd=Path(settings_path).parent,
+            proc = subprocess.Popen(argv or command(phase, settings_path),
+                                    cwd=Path(settings_path).parent,
                                     env=env, stdout=out, stderr=subprocess.STDOUT,
                                     start_new_session=True)
         start = time.monotonic()
@@ -78,9 +80,9 @@ def phase_name(phase):
                                                                                       phase)
 
 
-def rerun(phase, settings_path, env, timeout=600.0) -> str:
+def rerun(phase, settings_path, env, timeout=600.0, argv=None) -> str:
     """Run the command to its end; return its console output (the log lines)."""
-    proc = subprocess.run(command(phase, settings_path), cwd=Path(settings_path).parent,
+    proc = subprocess.run(argv or command(phase, settings_path), cwd=Path(settings_path).parent,
                           env=env, capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc.stdout + proc.stderr
@@ -118,3 +120,13 @@ def assert_clean(folder, pattern):
     left = [p.relative_to(folder) for p in folder.rglob("*")
             if p.match(pattern) or p.name.endswith(".tmp") or p.name.startswith(".nmsm.lock")]
     assert not left, f"left in {folder}: {left}"
+
+
+def slow_toy_predictor(folder, intervention):
+    """The challenge's toy predictor (tests/challenge_toy.py) taking ``TOY_SECONDS`` (s)
+    per entry, so that a scoring run can be killed between two entries."""
+    from challenge_toy import toy_predictor
+
+    time.sleep(float(os.environ.get("TOY_SECONDS", "0")))
+    return toy_predictor(folder, intervention)
+

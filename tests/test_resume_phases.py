@@ -1,0 +1,112 @@
+"""Kill and resume from the command line: ``nmsm metabolics`` with the energy-minimizing
+static optimization, ``nmsm verify`` on its own and ``nmsm challenge score``, and the
+sarcoma study (library only: a python driver in a child process); see
+tests/test_resume.py for the procedure (an uninterrupted run, a run SIGKILLed at a random
+point after its first checkpoint, the rerun: it says where it resumed, equals the
+uninterrupted run, leaves no checkpoint, lock or temporary file)."""
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from nmsm import cli, ocp
+from nmsm.datasets import uf_subject_3
+from resume_harness import (assert_clean, assert_same_results, environment,
+                            kill_after_checkpoint, rerun)
+from test_resume_ocp import COMMON, inputs  # noqa: F401 (the module fixture)
+
+HERE = Path(__file__).parent
+ROOT = uf_subject_3()
+
+
+def test_metabolics_with_energy_static_optimization_resumes_after_a_kill(tmp_path):
+    mtp = ROOT / "reference_results" / "mtp" / "MTPResultsV3"
+    body = (f'model = "{ROOT / "models" / "UF_Subject_3_reduced_muscles.osim"}"\n'
+            f'muscle_parameters = "{mtp / "UF_Subject_3_reduced_muscles_mtp.osimx"}"\n'
+            f'muscle_analysis = "{ROOT / "preprocessed" / "MAData" / "gait_1"}"\n'
+            f'inverse_dynamics = "{ROOT / "preprocessed" / "IDData" / "gait_1.sto"}"\n'
+            'static_optimization = "min_energy"\nenergy_model = "B04"\nmodels = ["B04"]\n'
+            "distance = 1.4\n")
+    for name in ("reference", "run"):
+        (tmp_path / f"{name}.toml").write_text(body + f'results_dir = "{name}"\n')
+    env = environment(NMSM_CHECKPOINT_EVERY=10)
+    os.environ["NMSM_CHECKPOINT_EVERY"] = "10"
+    try:
+        assert cli.main(["metabolics", str(tmp_path / "reference.toml")]) == 0
+    finally:
+        del os.environ["NMSM_CHECKPOINT_EVERY"]
+    pattern = "metabolics_checkpoint.npz"
+    delay = kill_after_checkpoint("metabolics", tmp_path / "run.toml", tmp_path / "run",
+                                  pattern, np.random.default_rng(7), 1.0, env)
+    out = rerun("metabolics", tmp_path / "run.toml", env)
+    resumed = [line for line in out.splitlines() if "resuming from the checkpoint" in line]
+    assert resumed, f"no resume after the kill at +{delay:.2f} s:\n{out[-2000:]}"
+    done, total = map(int, resumed[0].split("after ")[1].split(" frame")[0].split(" of "))
+    assert 0 < done < total and done % 10 == 0, resumed   # 3 starts x frames, every 10
+    assert "taking over the lock" in (tmp_path / "run" / "log.txt").read_text()
+    # the frames are independent: the resumed run repeats the uninterrupted one's solves
+    assert assert_same_results(tmp_path / "reference", tmp_path / "run", 1e-9, 1e-12) == 2
+    a, b = (pd.read_csv(tmp_path / n / "summary.csv", index_col=0) for n in ("reference", "run"))
+    np.testing.assert_allclose(b.cot_gross, a.cot_gross, rtol=1e-10)
+    assert_clean(tmp_path / "run", "metabolics_checkpoint.*")
+
+
+def test_verify_on_its_own_resumes_after_a_kill(inputs, tmp_path):  # noqa: F811
+    for f in ("ik.sto", "grf.sto", "loads.xml"):
+        (tmp_path / f).write_bytes((inputs / f).read_bytes())
+    (tmp_path / "track.toml").write_text(COMMON + 'results_dir = "tracking"\n[tracking]\n'
+                                         "mesh_intervals = 30\ncontact_threshold = 1.0\n")
+    assert cli.main(["track", str(tmp_path / "track.toml")]) == 0
+    head = COMMON + 'tracking_results = "tracking"\n'
+    for name in ("reference", "run"):
+        (tmp_path / f"{name}.toml").write_text(head + f'results_dir = "{name}"\n')
+    assert cli.main(["verify", str(tmp_path / "reference.toml")]) == 0
+    env = environment(NMSM_CHECKPOINT_EVERY=1)
+    pattern = "verification_checkpoint.npz"
+    delay = kill_after_checkpoint("verify", tmp_path / "run.toml", tmp_path / "run", pattern,
+                                  np.random.default_rng(8), 0.02, env, attempts=5)
+    out = rerun("verify", tmp_path / "run.toml", env)
+    resumed = [line for line in out.splitlines() if "resuming from the checkpoint" in line]
+    assert resumed and "verification" in resumed[0], \
+        f"no resume after the kill at +{delay:.2f} s:\n{out[-2000:]}"
+    assert "taking over the lock" in (tmp_path / "run" / "log.txt").read_text()
+    assert assert_same_results(tmp_path / "reference", tmp_path / "run", 0, 1e-4,
+                               relative_to_column=True) >= 2
+    assert ocp.load_result(tmp_path / "run").solver["success"]
+    assert_clean(tmp_path / "run", pattern)
+
+
+def test_challenge_score_resumes_with_only_the_unfinished_entries(tmp_path):
+    from test_challenge_score import ENTRIES, _write
+
+    subs = _write(tmp_path / "subs", ENTRIES)
+    predictor = "resume_harness:slow_toy_predictor"
+    env = environment(TOY_SECONDS=0.25, PYTHONPATH=os.pathsep.join(
+        [str(HERE)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+
+    def argv(out):
+        return [sys.executable, "-m", "nmsm.cli", "challenge", "score", str(subs),
+                "--predictor", predictor, "--scheduler", "serial", "--results", str(out)]
+
+    rerun("challenge", tmp_path / "x.toml", env, argv=argv(tmp_path / "reference"))
+    out = tmp_path / "run"
+    delay = kill_after_checkpoint("challenge", tmp_path / "x.toml", out, "*/task.json",
+                                  np.random.default_rng(9), 0.8, env, argv=argv(out))
+    finished = sorted(p.parent.name for p in out.glob("*/task.json"))
+    assert 1 <= len(finished) < 5, (delay, finished)
+    assert not (out / "leaderboard.csv").exists()
+    text = rerun("challenge", tmp_path / "x.toml", env, argv=argv(out))
+    assert f"5 tasks, {len(finished)} finished before, {5 - len(finished)} to run" in text, text
+    for stem in finished:                    # a finished entry is never predicted again
+        assert (out / stem / "runs.txt").read_text().count("run") == 1, stem
+    want = pd.read_csv(tmp_path / "reference" / "leaderboard.csv")
+    got = pd.read_csv(out / "leaderboard.csv")
+    pd.testing.assert_frame_equal(got, want)
+    for stem in ENTRIES:
+        a, b = (json.loads((d / stem / "score_card.json").read_text())
+                for d in (tmp_path / "reference", out))
+        assert a["score"] == b["score"] and a["measures"] == b["measures"], stem
+    assert_clean(out, "*.partial")
