@@ -1,7 +1,9 @@
-# Conda environment for nmsm (same packages as pyproject.toml; OpenSim and CasADi from pip).
+# Conda environment for nmsm (same packages as pyproject.toml; OpenSim from the OpenSim conda
+# channel, which also has macOS builds; CasADi from pip).
 # conda env create -f environment.yml && conda activate nmsm && nmsm book
 name: nmsm
 channels:
+  - opensim-org
   - conda-forge
 dependencies:
   - python>=3.11,<3.13
@@ -13,9 +15,9 @@ dependencies:
   - tqdm>=4.66
   - distributed>=2024.1
   - jupyterlab>=4.0
+  - opensim-org::opensim>=4.6
   - pip
   - pip:
-      - opensim>=4.6
       - casadi>=3.8
       - ezc3d>=1.5
       - viser>=1.1,<1.2

@@ -29,6 +29,7 @@ def _environment():
         for item in items:
             if item.startswith("-e"):
                 continue
+            item = item.split("::", 1)[-1]     # a conda channel prefix (opensim-org::opensim)
             r = Requirement(item.replace("=", "==", 1) if "=" in item and not any(
                 op in item for op in ("==", ">=", "<=", "<", ">", "~=")) else item)
             if canonicalize_name(r.name) not in CONDA_ONLY:
