@@ -110,3 +110,49 @@ def test_challenge_score_resumes_with_only_the_unfinished_entries(tmp_path):
                 for d in (tmp_path / "reference", out))
         assert a["score"] == b["score"] and a["measures"] == b["measures"], stem
     assert_clean(out, "*.partial")
+
+
+SARCOMA_DRIVER = """
+import sys
+sys.path[:0] = [{tests!r}]
+from nmsm import ocp, sarcoma
+from test_ocp import PLANAR, synthetic_cycle
+from test_sarcoma import knee_actuation
+
+def outcome(result, muscles, body_mass, belt_speed):   # the planar model has no feet
+    return dict(final_time=result.final_time, knee_rms=float(
+        (result.coordinates[:, 3] ** 2).mean() ** 0.5))
+
+data, _ = synthetic_cycle(n=21)
+act, _ = knee_actuation()
+reference = ocp.track(PLANAR, data, mesh_intervals=6, contact_threshold=1.0, muscles=act,
+                      show_progress=False)
+study = sarcoma.run_study(PLANAR, data, reference, act, 70.0, strengths=(0.0, 1.0),
+                          results_dir={out!r}, show_progress=False, outcome_function=outcome)
+print("cases", sorted(study.cases), "failed", sorted(study.failed))
+"""
+
+
+def test_sarcoma_study_resumes_after_a_kill(tmp_path):
+    """The sarcoma study has no command: ``sarcoma.run_study`` in a python driver, on the
+    planar knee with the study's muscles (two psoas strengths, 6 mesh intervals)."""
+    def argv(out):
+        return [sys.executable, "-c", SARCOMA_DRIVER.format(tests=str(HERE), out=str(out))]
+
+    env = environment(NMSM_CHECKPOINT_EVERY=1)
+    first = rerun("sarcoma", tmp_path / "x.py", env, argv=argv(tmp_path / "reference"))
+    assert "cases [0.0, 1.0] failed []" in first, first[-2000:]
+    out = tmp_path / "run"
+    pattern = "psoas_*/design_checkpoint.npz"
+    delay = kill_after_checkpoint("sarcoma", tmp_path / "x.py", out, pattern,
+                                  np.random.default_rng(10), 0.05, env, attempts=5,
+                                  argv=argv(out))
+    text = rerun("sarcoma", tmp_path / "x.py", env, argv=argv(out))
+    resumed = [line for line in text.splitlines() if "resuming from the checkpoint" in line]
+    assert resumed and "design" in resumed[0], \
+        f"no resume after the kill at +{delay:.2f} s:\n{text[-2000:]}"
+    assert assert_same_results(tmp_path / "reference", out, 0, 1e-4,
+                               relative_to_column=True) >= 4
+    a, b = (pd.read_csv(d / "outcomes.csv", index_col=0) for d in (tmp_path / "reference", out))
+    np.testing.assert_allclose(b.to_numpy(float), a.to_numpy(float), rtol=1e-4, atol=1e-6)
+    assert_clean(out, "*_checkpoint.*")
