@@ -16,6 +16,7 @@ where the reference uses others than nmsm (MTP delays in 0.1 s).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -91,11 +92,28 @@ class _Reader:
         value = self.text(parent, tag)
         if value is None:
             return default
+        return self.convert(value, parent, tag)
+
+    def integer(self, parent, tag, default=None):
+        value = self.text(parent, tag)
+        return default if value is None else self.convert(value, parent, tag, whole=True)
+
+    def numbers(self, parent, tag) -> list:
+        return [self.convert(v, parent, tag) for v in self.words(parent, tag)]
+
+    def convert(self, value, parent, tag, whole=False):
+        """``value`` (text of ``parent/tag``) as a finite float (an int with ``whole``);
+        SettingsError naming the file and element otherwise."""
+        text = (value or "").strip()
         try:
-            return float(value)
+            number = float(text)
         except ValueError:
-            raise SettingsError(f"{self.path}: {self.label(parent)}/{tag}: '{value}' is not "
+            raise SettingsError(f"{self.path}: {self.label(parent)}/{tag}: '{text}' is not "
                                 "a number") from None
+        if not math.isfinite(number) or (whole and number != int(number)):
+            raise SettingsError(f"{self.path}: {self.label(parent)}/{tag}: '{text}' is not "
+                                + ("a whole number" if whole else "a finite number"))
+        return int(number) if whole else number
 
     def use_all(self, element, note=None):
         """Mark ``element`` and everything inside it as read (``note``: why)."""
@@ -168,7 +186,7 @@ def _jmp(r: _Reader) -> list:
             trial["marker_file"] = _path(r, marker_file, base)
         times = r.words(task, "time_range")
         if times:
-            trial["time_range"] = [float(t) for t in times]
+            trial["time_range"] = r.numbers(task, "time_range")
         entry["trials"] = [trial]
         joints = {}
         joint_set = r.find(task, "JMPJointSet")
@@ -209,7 +227,7 @@ def _jmp(r: _Reader) -> list:
         if bodies:
             entry["bodies"] = bodies
         r.text(task, "index")
-        index = int(float(task.findtext("index") or len(tasks) + 1))
+        index = r.number(task, "index", len(tasks) + 1)
         tasks.append((index, entry))
     out["tasks"] = [t for _, t in sorted(tasks, key=lambda t: t[0])]
     r.notes.append("orientation_bounds are taken as radians, translation_bounds as metres")
@@ -276,7 +294,7 @@ def _mtp(r: _Reader) -> list:
                      ("normalized_fiber_length_muscle_groups", "fiber_length_groups")):
         out[key] = r.words(tool, tag)
     if r.number(tool, "max_iterations") is not None:
-        out["max_iterations"] = int(r.number(tool, "max_iterations"))
+        out["max_iterations"] = r.integer(tool, "max_iterations")
     if r.number(tool, "step_tolerance") is not None:
         out["tolerance"] = r.number(tool, "step_tolerance")
     missing = r.words(tool, "missing_emg_channel_muscle_groups")
@@ -285,7 +303,7 @@ def _mtp(r: _Reader) -> list:
     if synergy is not None and r.flag(synergy, "is_enabled", False):
         out["missing_emg_groups"] = missing
         if r.number(synergy, "number_of_synergies") is not None:
-            out["n_synergies"] = int(r.number(synergy, "number_of_synergies"))
+            out["n_synergies"] = r.integer(synergy, "number_of_synergies")
         _mtp_terms(r, r.find(synergy, "RCNLCostTermSet"), costs)
     else:
         out["missing_emg_groups"] = []
@@ -388,7 +406,7 @@ def _ncp(r: _Reader) -> list:
         name = (group.findtext("muscle_group_name") or "").strip()
         count = group.findtext("num_synergies")
         if name and count is not None:
-            counts[name] = int(float(count))
+            counts[name] = r.convert(count, group, "num_synergies", whole=True)
     if len(set(counts.values())) == 1:
         out["synergy_count"] = next(iter(counts.values()))
         for group in groups:
@@ -479,20 +497,20 @@ def _gcp(r: _Reader) -> list:
             common[tag] = r.number(tool, tag)
     for tag in ("grid_width", "grid_height"):
         if r.number(tool, tag) is not None:
-            common[tag] = int(r.number(tool, tag))
+            common[tag] = r.integer(tool, tag)
     if r.flag(tool, "initialize_resting_spring_length") is not None:
         common["initialize_resting_spring_length"] = r.flag(tool,
                                                             "initialize_resting_spring_length")
     tasks = r.find(tool, "GCPTaskList")
     tasks = [] if tasks is None else sorted(
-        list(tasks), key=lambda t: float(t.findtext("index") or 0))
+        list(tasks), key=lambda t: r.convert(t.findtext("index") or "0", t, "index"))
     deviations = []
     for i, task in enumerate(tasks[:3], 1):
         r.used.add(task)
         common[f"stage{i}"] = _gcp_stage(r, task)
         sd = task.find("neighborStandardDeviation")
         if sd is not None:
-            deviations.append((float(sd.text), sd))
+            deviations.append((r.convert(sd.text, task, "neighborStandardDeviation"), sd))
     for i in range(len(tasks) + 1, 4):
         common[f"stage{i}"] = {"enabled": False}
     if deviations:

@@ -102,6 +102,9 @@ def read_ik_marker_weights(path) -> dict:
         except ValueError:
             raise SettingsError(f"{path}: marker task '{task.get('name')}' has a non-numeric "
                                 "weight") from None
+        if not np.isfinite(w):
+            raise SettingsError(f"{path}: marker task '{task.get('name')}': weight {w} is not "
+                                "a finite number")
         if apply and w > 0:
             weights[task.get("name")] = w
     if not weights:
@@ -114,6 +117,24 @@ def _bools(text, where):
     if len(parts) != 3 or any(p.lower() not in ("true", "false") for p in parts):
         raise SettingsError(f"{where}: expected three true/false values, got '{text}'")
     return tuple(p.lower() == "true" for p in parts)
+
+
+def _reference_numbers(text, where, tag) -> list:
+    """The numbers of a settings element's text; SettingsError naming it otherwise."""
+    try:
+        values = [float(x) for x in (text or "").split()]
+    except ValueError:
+        raise SettingsError(f"{where}: {tag}: '{(text or '').strip()}' is not a number") from None
+    if not all(np.isfinite(values)):
+        raise SettingsError(f"{where}: {tag}: '{(text or '').strip()}' is not a finite number")
+    return values
+
+
+def _reference_number(element, tag, default, where) -> float:
+    values = _reference_numbers(element.findtext(tag), where, tag)
+    if len(values) > 1:
+        raise SettingsError(f"{where}: {tag}: one number expected, got {len(values)}")
+    return values[0] if values else default
 
 
 def tasks_from_reference_settings(path, marker_folder) -> list:
@@ -133,23 +154,26 @@ def tasks_from_reference_settings(path, marker_folder) -> list:
         trc = Path(marker_folder) / file_name
         if not trc.is_file():
             raise SettingsError(f"{where}: marker file {trc} not found")
-        tr = [float(x) for x in (t.findtext("time_range") or "").split()]
+        tr = _reference_numbers(t.findtext("time_range"), where, "time_range")
         joints = []
         for j in t.iter("JMPJoint"):
             jw = f"{where}, joint '{j.get('name')}'"
             p, c = j.find("parent_frame_transformation"), j.find("child_frame_transformation")
+            for tag, e in (("parent_frame_transformation", p), ("child_frame_transformation", c)):
+                if e is None:
+                    raise SettingsError(f"{jw}: no {tag}")
             joints.append(JointFreedom(
                 j.get("name"),
                 _bools(p.findtext("translation"), jw), _bools(p.findtext("orientation"), jw),
                 _bools(c.findtext("translation"), jw), _bools(c.findtext("orientation"), jw),
-                float(p.findtext("translation_bounds") or 0.05),
-                float(p.findtext("orientation_bounds") or 0.5)))
+                _reference_number(p, "translation_bounds", 0.05, jw),
+                _reference_number(p, "orientation_bounds", 0.5, jw)))
         bodies = []
         for b in t.iter("JMPBody"):
             bodies.append(BodyFreedom(b.get("name"),
                                       (b.findtext("scale_body") or "false").strip() == "true",
                                       _bools(b.findtext("move_markers"), f"{where}, body")))
-        index = int(t.findtext("index") or len(tasks) + 1)
+        index = _reference_number(t, "index", len(tasks) + 1, where)
         trial = MarkerTrial(str(trc), tuple(tr) if len(tr) == 2 else None)
         tasks.append((index, Task(name, [trial], (t.findtext("marker_names") or "").split(),
                                   joints, bodies)))

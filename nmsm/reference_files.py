@@ -113,9 +113,26 @@ class Osimx:
 
 def _number(text, path, where):
     try:
-        return float(text)
+        value = float(text)
     except (TypeError, ValueError):
         raise DataError(f"{where}: '{text}' is not a number", path=path) from None
+    if not np.isfinite(value):
+        raise DataError(f"{where}: '{text.strip()}' is not a finite number", path=path)
+    return value
+
+
+def _count(text, path, where, error=DataError):
+    """A whole number >= 1 (synergy counts)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not (np.isfinite(value) and value == int(value) and value >= 1):
+        message = f"{where}: '{(text or '').strip()}' is not a whole number (1 or more)"
+        if error is DataError:
+            raise DataError(message, path=path)
+        raise error(f"{path}: {message}")
+    return int(value)
 
 
 def _contact_value(kind, text, path, where):
@@ -170,7 +187,7 @@ def read_osimx(path) -> Osimx:
                 if syn.tag != "RCNLSynergy" or not group or count is None:
                     out.unread.append(f"RCNLSynergySet/{syn.tag}")
                     continue
-                out.synergies[group] = int(_number(count, path, f"synergy group '{group}'"))
+                out.synergies[group] = _count(count, path, f"synergy group '{group}'")
         elif child.tag == "RCNLContactSurfaceSet":
             for k, surface in enumerate(child):
                 where = f"RCNLContactSurface {k + 1}"
@@ -381,7 +398,8 @@ def read_reference_settings(path) -> dict:
         "activation_groups": words("activation_muscle_groups"),
         "fiber_length_groups": words("normalized_fiber_length_muscle_groups"),
         "synergy_extrapolation": enabled,
-        "n_synergies": (int(synergy.findtext("number_of_synergies") or 3)
+        "n_synergies": (_count(synergy.findtext("number_of_synergies") or "3", path,
+                               "MTPSynergyExtrapolation/number_of_synergies", SettingsError)
                         if synergy is not None else 0),
         "results_dir": (tool.findtext("results_directory") or "").strip(),
     }
