@@ -105,6 +105,19 @@ def worker_interpreter() -> str:
     return worker_python()
 
 
+def _worker_line() -> str:
+    """Which interpreter the OpenSim worker runs under, and why."""
+    import os
+
+    configured = os.environ.get("NMSM_OPENSIM_PYTHON", "").strip()
+    try:
+        python = worker_interpreter()
+    except NmsmError as exc:
+        return f"OpenSim worker interpreter: none ({exc})"
+    why = "NMSM_OPENSIM_PYTHON" if configured else "this interpreter; NMSM_OPENSIM_PYTHON not set"
+    return f"OpenSim worker interpreter: {python} ({why})"
+
+
 def _versions() -> list:
     lines = [f"Python {platform.python_version()} ({sys.executable}) on {platform.platform()}",
              f"nmsm {__version__} ({Path(__file__).resolve().parent})"]
@@ -159,6 +172,7 @@ def run_checks(data_dir=None, out=print) -> bool:
 
     for line in _versions():
         out(f"      {line}")
+    out(f"      {_worker_line()}")
     for name, check in (("opensim worker", _check_worker), ("ipopt", _check_ipopt)):
         try:
             report(True, name, check())

@@ -981,11 +981,10 @@ def read_xml(path, what: str, error=DataError):
         return ET.parse(path).getroot()
     except FileNotFoundError:
         raise error(f"{path}: {what} not found") from None
-    except ET.ParseError as exc:   # the parser's line (and column, in its message)
-        line = exc.position[0] if getattr(exc, "position", None) else None
-        if issubclass(error, DataError):
-            raise error(f"not a readable {what}: {exc}", path=path, line=line) from None
-        where = f"{path}, line {line}" if line else f"{path}"
-        raise error(f"{where}: not a readable {what}: {exc}") from None
+    except ET.ParseError as exc:   # the parser's message ends "line L, column C"
+        err = error(f"{path}: not a readable {what}: {exc}")
+        err.path = str(path)
+        err.line = exc.position[0] if getattr(exc, "position", None) else None
+        raise err from None
     except (OSError, ValueError) as exc:   # unreadable, or a text encoding expat refuses
         raise error(f"{path}: not a readable {what}: {exc}") from None

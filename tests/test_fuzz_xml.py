@@ -175,7 +175,7 @@ def test_another_root_element_or_not_xml(originals, tmp_path, kind):
 def test_a_parse_error_names_file_line_and_column(tmp_path):
     path = tmp_path / "model.osimx"
     path.write_text("<NMSMPipelineDocument>\n  <OsimxModel>\n  </Osimx>\n")
-    with pytest.raises(DataError, match=r"model\.osimx, line 3: not a readable \.osimx "
+    with pytest.raises(DataError, match=r"model\.osimx: not a readable \.osimx "
                        r"file: mismatched tag: line 3, column 4") as err:
         reference_files.read_osimx(path)
     assert err.value.path == str(path) and err.value.line == 3

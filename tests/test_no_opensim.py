@@ -71,6 +71,8 @@ def test_the_first_worker_call_says_what_to_install(blocked):
     assert len(failed) == 1 and "opensim worker" in failed[0] and \
         "NMSM_OPENSIM_PYTHON" in failed[0], doctor.stdout
     assert any(line.startswith("ok") and "ipopt:" in line for line in doctor.stdout.splitlines())
+    assert (f"OpenSim worker interpreter: {sys.executable} (this interpreter; "
+            "NMSM_OPENSIM_PYTHON not set)") in doctor.stdout
 
 
 #: Test files that need no OpenSim worker (numerics, settings, files, IPOPT).
@@ -101,6 +103,7 @@ def test_worker_tests_pass_with_opensim_from_another_environment(blocked, tmp_pa
                             capture_output=True, text=True, timeout=300)
     assert doctor.returncode == 0, doctor.stdout
     assert f"in the worker ({python})" in doctor.stdout
+    assert f"OpenSim worker interpreter: {python} (NMSM_OPENSIM_PYTHON)" in doctor.stdout
 
 
 def test_pip_leaves_opensim_out_on_macos_only():
