@@ -153,6 +153,10 @@ def test_sarcoma_study_resumes_after_a_kill(tmp_path):
         f"no resume after the kill at +{delay:.2f} s:\n{text[-2000:]}"
     assert assert_same_results(tmp_path / "reference", out, 0, 1e-4,
                                relative_to_column=True) >= 4
-    a, b = (pd.read_csv(d / "outcomes.csv", index_col=0) for d in (tmp_path / "reference", out))
+    # the outcomes (not the solver's iteration count or final violation, which a resumed
+    # solve changes) equal the uninterrupted run's
+    a, b = (pd.read_csv(d / "outcomes.csv", index_col=0)[["final_time", "knee_rms"]]
+            for d in (tmp_path / "reference", out))
+    assert list(a.index) == list(b.index) == ["pre-surgery", "psoas 0 %", "psoas 100 %"]
     np.testing.assert_allclose(b.to_numpy(float), a.to_numpy(float), rtol=1e-4, atol=1e-6)
     assert_clean(out, "*_checkpoint.*")
