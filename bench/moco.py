@@ -37,6 +37,16 @@ RESULTS = Path(__file__).resolve().parent / "measured" / "moco.json"
 TOLERANCE = 1e-6
 COORDINATE_ERROR_DEG = 2.0      # nmsm's default allowable errors, used as Moco's weights
 TRANSLATION_ERROR_M = 0.01
+# Moco's torque-driven set-up, as a Moco user would write it (see moco.track): joint
+# torques of 100 N m optimal force (controls within +-10), a small effort on them; pelvis
+# residual actuators of 100 N (N m) optimal force, controls within +-10 (+-1000 N), their
+# effort weight 1000 per control^2 = 0.1 per N^2 (the residual penalty); explicit multibody
+# dynamics (Moco's default; implicit was measured worse: see the results file's notes);
+# Moco's sparsity detection ("random") for its finite-difference derivatives.
+MOCO_TRACK = dict(joint_optimal_force=100.0, joint_effort_weight=0.01,
+                  residual_optimal_force=100.0, residual_max_control=10.0,
+                  residual_effort_weight=1000.0, multibody_dynamics_mode="explicit",
+                  sparsity_detection="random")
 
 
 def calibration_loop() -> float:
@@ -71,7 +81,8 @@ def _measured_inputs(tm, data):
     return qf, u, loads
 
 
-def torque_driven(model, tm, data, meshes, moco_max_iterations, moco_max_seconds=None):
+def torque_driven(model, tm, data, meshes, moco_max_iterations, moco_max_seconds=None,
+                  moco_threads=None):
     """Both tools on the torque-driven tracking at each mesh size; returns the rows."""
     from nmsm import ocp, opensim_bridge
     from nmsm.errors import SolverError
@@ -103,7 +114,10 @@ def torque_driven(model, tm, data, meshes, moco_max_iterations, moco_max_seconds
                                  data.load_bodies, loads, mesh_intervals=N,
                                  coordinate_weights=weights, tolerance=TOLERANCE,
                                  max_iterations=moco_max_iterations,
-                                 max_seconds=moco_max_seconds)
+                                 max_seconds=moco_max_seconds, threads=moco_threads,
+                                 ipopt_print_level=5, log_path=str(
+                                     Path(tempfile.mkdtemp()) / "moco_track.log"),
+                                 **MOCO_TRACK)
         moco_wall = time.perf_counter() - t0
         ref = resample(data.time - data.time[0], qf, mo["time"] - data.time[0])
         deg, cm = _rmse_deg_cm(tm, mo["coordinates"], ref)
@@ -115,7 +129,9 @@ def torque_driven(model, tm, data, meshes, moco_max_iterations, moco_max_seconds
                     max_translation_rmse_cm=cm,
                     max_residual_force=float(res[:, ~rot].max()),
                     max_residual_moment=float(res[:, rot].max()),
-                    ground_reaction_rmse_percent_bw=0.0)
+                    ground_reaction_rmse_percent_bw=0.0, threads=mo["threads"],
+                    **{k: mo[k] for k in ("last_inf_pr", "last_inf_du",
+                                          "restoration_iterations") if k in mo})
         row = dict(problem="torque-driven tracking", mesh_intervals=N, nmsm=nmsm, moco=moco,
                    ratio=moco_wall / nmsm_wall, calibration_loop_seconds=calibration_loop())
         rows.append(row)
@@ -139,6 +155,10 @@ def print_row(row):
         if "moment_rmse" in d:
             line += f", muscle moment RMSE {d['moment_rmse']:.2e} N m"
         print(line)
+        if "last_inf_pr" in d:
+            print(f"        {d['threads']} threads; last iterate: constraint violation "
+                  f"{d['last_inf_pr']:.2e}, dual infeasibility {d['last_inf_du']:.2e}, "
+                  f"{d['restoration_iterations']} restoration iterations")
     print(f"  ratio Moco / nmsm (wall): {row['ratio']:.1f}")
 
 
@@ -231,15 +251,36 @@ def muscle_driven(model_path, tm, data, mesh, moco_max_iterations, moco_max_seco
     return rows
 
 
+# What was measured while choosing MOCO_TRACK (mesh 20, 1 thread, IPOPT print level 5,
+# each solve stopped after 180-240 s; calibration loop 3.5 s, load average ~13 on 2 cores)
+NOTES = [
+    "Moco's IPOPT log shows no infeasibility, no restoration phase and no oscillation: "
+    "full steps, the constraint violation falling from 392 at the guess (tracked "
+    "coordinates and speeds, zero torques) to 0.4 in 6 iterations; the cost is per "
+    "iteration: 5.3 s of CPU per constraint Jacobian (finite differences through OpenSim), "
+    "about 8 s of CPU per iteration, with a limited-memory Hessian that needs many iterations",
+    "residuals of 1 N optimal force (controls within +-1000) and Moco's default sparsity: 7 "
+    "iterations in 180 s, objective gradient 1.15 s of CPU per evaluation, worst joint "
+    "angle RMSE 4.3 deg at the last iterate",
+    "residuals of 100 N optimal force (controls within +-10) and sparsity detection "
+    "'random': 6 iterations in 240 s, objective gradient 0.41 s of CPU per evaluation, "
+    "worst joint angle RMSE 2.5 deg, constraint violation 0.40 at the last iterate",
+    "the same with implicit multibody dynamics: the first step raises the objective from "
+    "0.0015 to 2,107, worst joint angle RMSE 17.8 deg after 6 iterations (constraint "
+    "violation 1.28): explicit dynamics kept",
+]
+
 DIFFERENCES = {
     "torque-driven tracking": [
         "nmsm: triple-integrator collocation (jerk controls) at N+1 nodes, exact first and "
         "second derivatives assembled node by node; Moco: Hermite-Simpson at 2N+1 points, "
-        "finite-difference Jacobians, limited-memory Hessian (Moco's defaults)",
+        "finite-difference Jacobians (with Moco's 'random' sparsity detection), "
+        "limited-memory Hessian (Moco's default), explicit multibody dynamics",
         "nmsm: pelvis residuals constrained to zero, ground reactions are controls tracked "
         "to the measured ones, periodic cycle; Moco: measured reactions applied as "
-        "ExternalLoads, pelvis residual actuators penalized (weight 0.1 per N^2), no "
-        "periodicity",
+        "ExternalLoads, pelvis residual actuators (100 N or N m optimal force, bounded to +-1000) "
+        "penalized (weight 0.1 per N^2), no periodicity; Moco's initial guess: the tracked "
+        "coordinates and their speeds, zero controls",
         "cost: nmsm tracks coordinates (2 deg, 1 cm), joint moments to inverse dynamics "
         "(10 N m), reactions and jerk; Moco tracks coordinates with the same allowable "
         "errors as weights plus a small joint-torque effort",
@@ -275,7 +316,12 @@ def main():
     parser.add_argument("--moco-max-seconds", type=float, default=1800.0,
                         help="wall-time cap of each Moco solve (default 1800 s); a capped "
                              "solve is reported as not converged")
-    parser.add_argument("--skip-inverse", action="store_true")
+    parser.add_argument("--skip-inverse", action="store_true",
+                        help="no muscle-driven comparison; its rows of an existing results "
+                             "file are kept")
+    parser.add_argument("--moco-threads", type=int, default=None,
+                        help="Moco's parallel setting (default: unset, Moco uses every "
+                             "hardware thread); nmsm runs serially")
     parser.add_argument("--skip-tracking", action="store_true",
                         help="only the muscle-driven comparison; the tracking rows of an "
                              "existing results file are kept")
@@ -298,6 +344,9 @@ def main():
     if args.skip_tracking and args.output.is_file():
         rows = [r for r in json.loads(args.output.read_text())["rows"]
                 if not r["problem"].startswith("muscle-driven")]
+    if args.skip_inverse and args.output.is_file():
+        rows = [r for r in json.loads(args.output.read_text())["rows"]
+                if r["problem"].startswith("muscle-driven")]
 
     def write():
         """The results so far (rewritten after every problem: a partial run keeps them)."""
@@ -305,23 +354,26 @@ def main():
                    machine=dict(processor=platform.processor(),
                                 python=platform.python_version(), casadi=casadi.__version__),
                    tolerance=TOLERANCE, rows=rows, differences=DIFFERENCES,
+                   moco_track_settings=MOCO_TRACK, moco_track_notes=NOTES,
                    command="python bench/moco.py --meshes " + " ".join(map(str, args.meshes))
                    + ("" if args.skip_inverse else f" --inverse-mesh {args.inverse_mesh}")
                    + f" --moco-max-iterations {args.moco_max_iterations} --moco-max-seconds "
-                   f"{args.moco_max_seconds:g}")
+                   f"{args.moco_max_seconds:g}"
+                   + ("" if args.moco_threads is None else f" --moco-threads {args.moco_threads}")
+                   + (" --skip-inverse" if args.skip_inverse else ""))
         with atomic_write(args.output) as fh:
             json.dump(out, fh, indent=1, default=float)
 
     # smallest mesh first, then the muscle-driven comparison, then the larger meshes
     meshes = [] if args.skip_tracking else sorted(args.meshes)
     caps = (args.moco_max_iterations, args.moco_max_seconds)
-    rows += torque_driven(model, tm, data, meshes[:1], *caps)
+    rows += torque_driven(model, tm, data, meshes[:1], *caps, args.moco_threads)
     write()
     if not args.skip_inverse:
         rows += muscle_driven(model, tm, data, args.inverse_mesh, *caps)
         write()
     for N in meshes[1:]:
-        rows += torque_driven(model, tm, data, [N], *caps)
+        rows += torque_driven(model, tm, data, [N], *caps, args.moco_threads)
         write()
     print(f"written {args.output}")
 

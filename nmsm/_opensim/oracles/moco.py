@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -238,15 +239,29 @@ def _trajectory(solution, names, kind):
     return {n: matrix[:, labels.index(n)] for n in names if n in labels}
 
 
-def _solver(study, mesh_intervals, tolerance, max_iterations):
+def _solver(study, mesh_intervals, tolerance, max_iterations, ipopt_print_level=0,
+            multibody_dynamics_mode="explicit", threads=None, sparsity_detection=None):
     solver = study.initCasADiSolver()
+    if sparsity_detection is not None:
+        solver.set_optim_sparsity_detection(str(sparsity_detection))
     solver.set_num_mesh_intervals(int(mesh_intervals))
     solver.set_optim_convergence_tolerance(float(tolerance))
     solver.set_optim_constraint_tolerance(float(tolerance))
     solver.set_optim_max_iterations(int(max_iterations))
-    solver.set_verbosity(0)
-    solver.set_optim_ipopt_print_level(0)
+    solver.set_multibody_dynamics_mode(str(multibody_dynamics_mode))
+    if threads is not None:
+        solver.set_parallel(int(threads))
+    # Moco passes IPOPT's print level on only at verbosity 2 (0: nothing, not even a summary)
+    solver.set_verbosity(2 if ipopt_print_level else 0)
+    solver.set_optim_ipopt_print_level(int(ipopt_print_level))
     return solver
+
+
+def _threads(threads):
+    """Threads Moco's solver evaluates with: ``parallel`` 0 -> 1, 1 (or unset and no
+    OPENSIM_MOCO_PARALLEL) -> all hardware threads, n > 1 -> n."""
+    value = threads if threads is not None else int(os.environ.get("OPENSIM_MOCO_PARALLEL", 1))
+    return os.cpu_count() if value == 1 else max(int(value), 1)
 
 
 def _report(solution, solver_wall, total_wall, n_variables):
@@ -255,6 +270,45 @@ def _report(solution, solver_wall, total_wall, n_variables):
                     solution.getObjective()), solver_wall_time=float(solver_wall),
                 wall_time=float(total_wall), moco_solver_duration=float(
                     solution.getSolverDuration()), n_variables=int(n_variables))
+
+
+_ITERATION = re.compile(r"^\s*(\d+)(r?)\s+(\S+)\s+(\S+)\s+(\S+)\s+(\S+)\s+\S+\s+\S+\s+\S+\s+(\S+)")
+
+
+def ipopt_iterations(log_path):
+    """IPOPT's iteration lines in a console log (print level 5): a list of dicts with
+    ``iteration``, ``restoration`` (bool), ``objective``, ``inf_pr`` (max constraint
+    violation), ``inf_du`` (scaled dual infeasibility), ``lg_mu`` and ``alpha_pr``; empty
+    when the log has none (print level below 5)."""
+    out = []
+    with open(log_path, errors="replace") as f:
+        for line in f:
+            m = _ITERATION.match(line)
+            if not m:
+                continue
+            try:
+                values = [float(v) for v in m.group(3, 4, 5)]
+                lg_mu = float(m.group(6))
+                alpha = float(m.group(7).rstrip("hHfFkKnNwWsStTrR"))
+            except ValueError:
+                continue
+            out.append(dict(iteration=int(m.group(1)), restoration=bool(m.group(2)),
+                            objective=values[0], inf_pr=values[1], inf_du=values[2],
+                            lg_mu=lg_mu, alpha_pr=alpha))
+    return out
+
+
+def _iteration_summary(log_path):
+    """Last IPOPT iterate and counts from the log: what a capped solve had reached."""
+    lines = ipopt_iterations(log_path) if os.path.isfile(log_path) else []
+    if not lines:
+        return {}
+    last = lines[-1]
+    return dict(last_inf_pr=last["inf_pr"], last_inf_du=last["inf_du"],
+                last_objective=last["objective"], restoration_iterations=sum(
+                    r["restoration"] for r in lines),
+                full_steps=sum(r["alpha_pr"] == 1.0 for r in lines),
+                logged_iterations=len(lines))
 
 
 def _n_variables(guess):
@@ -267,8 +321,10 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
           mesh_intervals=20, residuals=("pelvis_tilt", "pelvis_list", "pelvis_rotation",
                                         "pelvis_tx", "pelvis_ty", "pelvis_tz"),
           coordinate_weights=None, joint_optimal_force=100.0, residual_optimal_force=1.0,
-          joint_effort_weight=0.01, residual_effort_weight=0.1, tolerance=1e-6,
-          max_iterations=500, max_seconds=None, log_path=None):
+          joint_effort_weight=0.01, residual_effort_weight=0.1, residual_max_control=None,
+          tolerance=1e-6, max_iterations=500, max_seconds=None, log_path=None,
+          ipopt_print_level=0, multibody_dynamics_mode="explicit", threads=None,
+          sparsity_detection=None):
     """Torque-driven Moco tracking of ``q`` (n, len(coordinate_names); rad, m, at ``time_s``).
 
     Cost: sum_i w_i (q_i - q_exp,i)^2 + effort, integrated over the cycle
@@ -298,8 +354,9 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
             act.setName(f"tau_{n}")
             strength = residual_optimal_force if n in residuals else joint_optimal_force
             act.setOptimalForce(float(strength))
-            act.setMinControl(-1e3 / strength if n in residuals else -10.0)
-            act.setMaxControl(1e3 / strength if n in residuals else 10.0)
+            bound = (residual_max_control or 1e3 / strength) if n in residuals else 10.0
+            act.setMinControl(-float(bound))
+            act.setMaxControl(float(bound))
             model.addForce(act)
         model.finalizeConnections()
         processor = opensim.ModelProcessor(model)
@@ -324,7 +381,8 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
             effort.setWeightForControl(f"/forceset/tau_{n}", float(
                 residual_effort_weight if n in residuals else joint_effort_weight))
         problem.addGoal(effort)
-        solver = _solver(study, mesh_intervals, tolerance, max_iterations)
+        solver = _solver(study, mesh_intervals, tolerance, max_iterations, ipopt_print_level,
+                         multibody_dynamics_mode, threads, sparsity_detection)
         guess = solver.createGuess()
         gt = _array(guess.getTimeMat()).ravel()
         for k, n in enumerate(names):
@@ -345,6 +403,7 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
         speeds = _trajectory(solution, [paths[n] + "/speed" for n in names], "States")
         controls = _trajectory(solution, [f"/forceset/tau_{n}" for n in names], "Controls")
         report = _report(solution, solver_wall, time.perf_counter() - t_start, n_variables)
+        report.update(_iteration_summary(log), threads=_threads(threads))
     strength = np.array([residual_optimal_force if n in residuals else joint_optimal_force
                          for n in names])
     return dict(report, time=_array(solution.getTimeMat()).ravel(),
