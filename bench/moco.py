@@ -254,8 +254,8 @@ def muscle_driven(model_path, tm, data, mesh, moco_max_iterations, moco_max_seco
 # What was measured while choosing MOCO_TRACK (mesh 20, 1 thread, IPOPT print level 5,
 # each solve stopped after 180-240 s; calibration loop 3.5 s, load average ~13 on 2 cores)
 NOTES = [
-    "Moco's IPOPT log shows no infeasibility, no restoration phase and no oscillation: "
-    "full steps, the constraint violation falling from 392 at the guess (tracked "
+    "in its first iterations Moco's IPOPT log shows no infeasibility, no restoration "
+    "phase and no oscillation: full steps, the constraint violation falling from 392 at the guess (tracked "
     "coordinates and speeds, zero torques) to 0.4 in 6 iterations; the cost is per "
     "iteration: 5.3 s of CPU per constraint Jacobian (finite differences through OpenSim), "
     "about 8 s of CPU per iteration, with a limited-memory Hessian that needs many iterations",

@@ -18,7 +18,6 @@ torque-driven tracking side by side.
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import re
 import sys
@@ -248,21 +247,6 @@ def contact_verification_and_design(tm, data, mesh=20, coordinate_error_deg=1.5)
               f"{m['ground_reaction_rmse_percent_bw']:.1f} % BW (RMSE vs reference)")
 
 
-@contextlib.contextmanager
-def _console_to(path):
-    """This process's C-level stdout (IPOPT's own report) into ``path``."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    with open(path, "w") as f:
-        os.dup2(f.fileno(), 1)
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            os.dup2(saved, 1)
-            os.close(saved)
-
-
 _TIMING = re.compile(r"^\s*([A-Za-z][A-Za-z0-9 ]*?)\.*:\s*([0-9.]+) \(sys:\s*([0-9.]+)\s+wall:"
                      r"\s*([0-9.]+)\)")
 
@@ -290,11 +274,12 @@ def profiled_track(tm, data, solve=None, **kwargs):
     import tempfile
 
     from nmsm import ocp
+    from nmsm.console import console_to
 
     with tempfile.TemporaryDirectory() as folder:
         log = os.path.join(folder, "ipopt.txt")
         t0, c0 = time.perf_counter(), time.process_time()
-        with _console_to(log):
+        with console_to(log):
             r = (solve or ocp.track)(tm, data, show_progress=False, ipopt={
                 "print_level": 3, "print_timing_statistics": "yes"}, **kwargs)
         total, cpu_total = time.perf_counter() - t0, time.process_time() - c0

@@ -232,7 +232,7 @@ def test_mtp_and_ncp_share_the_synergy_tools_without_importing_each_other():
 # the rows of CONTRIBUTING.md's layout map, lowest first: a module imports only modules of
 # its own row or of the rows before it (first matching prefix decides)
 LAYERS = (
-    ("errors", "runtime", "settings", "cache", "datasets", "backend", "batch"),
+    ("errors", "runtime", "settings", "cache", "datasets", "backend", "batch", "console"),
     ("_opensim",),
     ("io", "c3d_format", "model", "opensim_bridge"),
     ("results", "ipopt"),

@@ -22,10 +22,8 @@ from __future__ import annotations
 
 import contextlib
 import os
-import re
 import shlex
 import subprocess
-import sys
 import tempfile
 import time
 import xml.etree.ElementTree as ET
@@ -33,6 +31,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import opensim
 
+from ...console import console_to, ipopt_iterations
 from ...errors import DataError, OpenSimError
 from ..core import load
 
@@ -191,25 +190,6 @@ def _coordinate_paths(model, names):
 
 
 @contextlib.contextmanager
-def _console_to(path):
-    """Send this process's C-level stdout (Moco's and IPOPT's console output) to ``path``,
-    working in that file's folder (Moco writes a 'delete_this_to_stop_optimization' file
-    into the working folder while it solves)."""
-    sys.stdout.flush()
-    saved, cwd = os.dup(1), os.getcwd()
-    with open(path, "w") as f:
-        os.dup2(f.fileno(), 1)
-        os.chdir(os.path.dirname(os.path.abspath(path)))
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            os.dup2(saved, 1)
-            os.close(saved)
-            os.chdir(cwd)
-
-
-@contextlib.contextmanager
 def _time_cap(folder, seconds):
     """Stop Moco after ``seconds`` of wall time the way Moco offers: by deleting the
     'delete_this_to_stop_optimization' file it writes into the working folder (the solve
@@ -270,32 +250,6 @@ def _report(solution, solver_wall, total_wall, n_variables):
                     solution.getObjective()), solver_wall_time=float(solver_wall),
                 wall_time=float(total_wall), moco_solver_duration=float(
                     solution.getSolverDuration()), n_variables=int(n_variables))
-
-
-_ITERATION = re.compile(r"^\s*(\d+)(r?)\s+(\S+)\s+(\S+)\s+(\S+)\s+(\S+)\s+\S+\s+\S+\s+\S+\s+(\S+)")
-
-
-def ipopt_iterations(log_path):
-    """IPOPT's iteration lines in a console log (print level 5): a list of dicts with
-    ``iteration``, ``restoration`` (bool), ``objective``, ``inf_pr`` (max constraint
-    violation), ``inf_du`` (scaled dual infeasibility), ``lg_mu`` and ``alpha_pr``; empty
-    when the log has none (print level below 5)."""
-    out = []
-    with open(log_path, errors="replace") as f:
-        for line in f:
-            m = _ITERATION.match(line)
-            if not m:
-                continue
-            try:
-                values = [float(v) for v in m.group(3, 4, 5)]
-                lg_mu = float(m.group(6))
-                alpha = float(m.group(7).rstrip("hHfFkKnNwWsStTrR"))
-            except ValueError:
-                continue
-            out.append(dict(iteration=int(m.group(1)), restoration=bool(m.group(2)),
-                            objective=values[0], inf_pr=values[1], inf_du=values[2],
-                            lg_mu=lg_mu, alpha_pr=alpha))
-    return out
 
 
 def _iteration_summary(log_path):
@@ -394,7 +348,8 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
         n_variables = _n_variables(guess)
         t0 = time.perf_counter()
         log = log_path or os.path.join(folder, "moco.log")
-        with _console_to(log), _time_cap(os.path.dirname(os.path.abspath(log)), max_seconds):
+        folder_of_log = os.path.dirname(os.path.abspath(log))
+        with console_to(log, folder_of_log), _time_cap(folder_of_log, max_seconds):
             solution = study.solve()
         solver_wall = time.perf_counter() - t0
         if not solution.success():
@@ -482,7 +437,8 @@ def inverse(model_path, muscle_names, coordinate_names, time_s, q, load_bodies, 
         study.set_max_iterations(int(max_iterations))
         t0 = time.perf_counter()
         log = log_path or os.path.join(folder, "moco.log")
-        with _console_to(log), _time_cap(os.path.dirname(os.path.abspath(log)), max_seconds):
+        folder_of_log = os.path.dirname(os.path.abspath(log))
+        with console_to(log, folder_of_log), _time_cap(folder_of_log, max_seconds):
             result = study.solve()
         solver_wall = time.perf_counter() - t0
         solution = result.getMocoSolution()
