@@ -1,14 +1,18 @@
 """nmsm against OpenSim Moco on the same problems, in one run, on this machine.
 
     PYTHONPATH=. python bench/moco.py [--meshes 20 50] [--moco-max-iterations 500]
+                                      [--moco-max-seconds 1800] [--moco-threads N]
                                       [--skip-inverse] [--output bench/measured/moco.json]
 
 1. Torque-driven tracking of the sample gait cycle (gait_1, 29 free coordinates of the
    full-body model, both feet loaded by the measured ground reactions): ``nmsm.ocp.track``
    in this process against a Moco ``MocoStudy`` (MocoStateTrackingGoal + MocoControlGoal,
-   Hermite-Simpson, Moco's default finite-difference derivatives and quasi-Newton
-   Hessian) in the OpenSim worker, at each mesh size; both IPOPT with MUMPS and the same
-   convergence and constraint tolerance (1e-6).
+   Hermite-Simpson, finite-difference derivatives with Moco's sparsity detection,
+   quasi-Newton Hessian, the settings of ``MOCO_TRACK``, Moco's default threads unless
+   ``--moco-threads``) in the OpenSim worker, at each mesh size; both IPOPT with MUMPS
+   and the same convergence and constraint tolerance (1e-6). A Moco solve stopped by
+   ``--moco-max-seconds`` is reported with its last iterate (tracking RMSE, residuals,
+   constraint violation and dual infeasibility from its IPOPT log).
 2. Muscle-driven, prescribed kinematics: MocoInverse of the 9 right-leg muscles of
    UF_Subject_3_reduced_muscles.osim (rigid tendons, DeGrooteFregly2016 curves, weak
    reserves on hip flexion, knee and ankle, cheap actuators on every other coordinate)

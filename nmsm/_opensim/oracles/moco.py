@@ -285,9 +285,15 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
     (``coordinate_weights``: per coordinate, default 1); effort: ``joint_effort_weight``
     times the squared joint controls (torque / ``joint_optimal_force``) plus
     ``residual_effort_weight`` times the squared residual controls (force in N or N m /
-    ``residual_optimal_force``). Initial guess: ``q`` and ``u`` (rad/s, m/s). Caps:
+    ``residual_optimal_force``; residual controls within +-``residual_max_control``,
+    default +-1000 N / ``residual_optimal_force``). Initial guess: ``q`` and ``u`` (rad/s,
+    m/s), zero controls. Solver: ``multibody_dynamics_mode`` ("explicit" or "implicit"),
+    ``threads`` (Moco's ``parallel``; None: Moco's default, every hardware thread),
+    ``sparsity_detection`` (None: Moco's default "none"; "random", "initial-guess"),
+    ``ipopt_print_level`` (5: IPOPT's iteration lines in the log, summarized in the report
+    as ``last_inf_pr``, ``last_inf_du``, ``restoration_iterations``). Caps:
     ``max_iterations``, ``max_seconds`` (wall time of the solve). Returns the
-    solver report plus ``time``, ``coordinates`` and ``speeds`` (n_points, n_coordinates)
+    solver report (with ``threads``) plus ``time``, ``coordinates`` and ``speeds`` (n_points, n_coordinates)
     and ``actuator_forces`` (n_points, n_coordinates; pelvis ones are the residuals).
     """
     t_start = time.perf_counter()
