@@ -272,6 +272,12 @@ NOTES = [
     "the same with implicit multibody dynamics: the first step raises the objective from "
     "0.0015 to 2,107, worst joint angle RMSE 17.8 deg after 6 iterations (constraint "
     "violation 1.28): explicit dynamics kept",
+    "with these settings, 2 threads, stopped after 1,800 s: 39 iterations; IPOPT's barrier "
+    "parameter reached its floor (1e-11) by iteration 13, the objective fell to 1.88 at "
+    "iteration 32 with the constraint violation at 2.9e-4, then h-type steps of the filter "
+    "line search raised it to 22.4 (constraint violation 0.25): the limited-memory "
+    "Hessian does not settle; 88 % of the wall time went into the finite-difference "
+    "constraint Jacobians (6.6 s of CPU, 40 s of wall time each on the loaded machine)",
 ]
 
 DIFFERENCES = {
