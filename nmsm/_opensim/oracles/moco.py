@@ -24,7 +24,6 @@ import contextlib
 import os
 import shlex
 import subprocess
-import sys
 import tempfile
 import time
 import xml.etree.ElementTree as ET
@@ -32,6 +31,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import opensim
 
+from ...console import console_to, ipopt_iterations
 from ...errors import DataError, OpenSimError
 from ..core import load
 
@@ -190,25 +190,6 @@ def _coordinate_paths(model, names):
 
 
 @contextlib.contextmanager
-def _console_to(path):
-    """Send this process's C-level stdout (Moco's and IPOPT's console output) to ``path``,
-    working in that file's folder (Moco writes a 'delete_this_to_stop_optimization' file
-    into the working folder while it solves)."""
-    sys.stdout.flush()
-    saved, cwd = os.dup(1), os.getcwd()
-    with open(path, "w") as f:
-        os.dup2(f.fileno(), 1)
-        os.chdir(os.path.dirname(os.path.abspath(path)))
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            os.dup2(saved, 1)
-            os.close(saved)
-            os.chdir(cwd)
-
-
-@contextlib.contextmanager
 def _time_cap(folder, seconds):
     """Stop Moco after ``seconds`` of wall time the way Moco offers: by deleting the
     'delete_this_to_stop_optimization' file it writes into the working folder (the solve
@@ -238,15 +219,29 @@ def _trajectory(solution, names, kind):
     return {n: matrix[:, labels.index(n)] for n in names if n in labels}
 
 
-def _solver(study, mesh_intervals, tolerance, max_iterations):
+def _solver(study, mesh_intervals, tolerance, max_iterations, ipopt_print_level=0,
+            multibody_dynamics_mode="explicit", threads=None, sparsity_detection=None):
     solver = study.initCasADiSolver()
+    if sparsity_detection is not None:
+        solver.set_optim_sparsity_detection(str(sparsity_detection))
     solver.set_num_mesh_intervals(int(mesh_intervals))
     solver.set_optim_convergence_tolerance(float(tolerance))
     solver.set_optim_constraint_tolerance(float(tolerance))
     solver.set_optim_max_iterations(int(max_iterations))
-    solver.set_verbosity(0)
-    solver.set_optim_ipopt_print_level(0)
+    solver.set_multibody_dynamics_mode(str(multibody_dynamics_mode))
+    if threads is not None:
+        solver.set_parallel(int(threads))
+    # Moco passes IPOPT's print level on only at verbosity 2 (0: nothing, not even a summary)
+    solver.set_verbosity(2 if ipopt_print_level else 0)
+    solver.set_optim_ipopt_print_level(int(ipopt_print_level))
     return solver
+
+
+def _threads(threads):
+    """Threads Moco's solver evaluates with: ``parallel`` 0 -> 1, 1 (or unset and no
+    OPENSIM_MOCO_PARALLEL) -> all hardware threads, n > 1 -> n."""
+    value = threads if threads is not None else int(os.environ.get("OPENSIM_MOCO_PARALLEL", 1))
+    return os.cpu_count() if value == 1 else max(int(value), 1)
 
 
 def _report(solution, solver_wall, total_wall, n_variables):
@@ -255,6 +250,19 @@ def _report(solution, solver_wall, total_wall, n_variables):
                     solution.getObjective()), solver_wall_time=float(solver_wall),
                 wall_time=float(total_wall), moco_solver_duration=float(
                     solution.getSolverDuration()), n_variables=int(n_variables))
+
+
+def _iteration_summary(log_path):
+    """Last IPOPT iterate and counts from the log: what a capped solve had reached."""
+    lines = ipopt_iterations(log_path) if os.path.isfile(log_path) else []
+    if not lines:
+        return {}
+    last = lines[-1]
+    return dict(last_inf_pr=last["inf_pr"], last_inf_du=last["inf_du"],
+                last_objective=last["objective"], restoration_iterations=sum(
+                    r["restoration"] for r in lines),
+                full_steps=sum(r["alpha_pr"] == 1.0 for r in lines),
+                logged_iterations=len(lines))
 
 
 def _n_variables(guess):
@@ -267,17 +275,25 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
           mesh_intervals=20, residuals=("pelvis_tilt", "pelvis_list", "pelvis_rotation",
                                         "pelvis_tx", "pelvis_ty", "pelvis_tz"),
           coordinate_weights=None, joint_optimal_force=100.0, residual_optimal_force=1.0,
-          joint_effort_weight=0.01, residual_effort_weight=0.1, tolerance=1e-6,
-          max_iterations=500, max_seconds=None, log_path=None):
+          joint_effort_weight=0.01, residual_effort_weight=0.1, residual_max_control=None,
+          tolerance=1e-6, max_iterations=500, max_seconds=None, log_path=None,
+          ipopt_print_level=0, multibody_dynamics_mode="explicit", threads=None,
+          sparsity_detection=None):
     """Torque-driven Moco tracking of ``q`` (n, len(coordinate_names); rad, m, at ``time_s``).
 
     Cost: sum_i w_i (q_i - q_exp,i)^2 + effort, integrated over the cycle
     (``coordinate_weights``: per coordinate, default 1); effort: ``joint_effort_weight``
     times the squared joint controls (torque / ``joint_optimal_force``) plus
     ``residual_effort_weight`` times the squared residual controls (force in N or N m /
-    ``residual_optimal_force``). Initial guess: ``q`` and ``u`` (rad/s, m/s). Caps:
+    ``residual_optimal_force``; residual controls within +-``residual_max_control``,
+    default +-1000 N / ``residual_optimal_force``). Initial guess: ``q`` and ``u`` (rad/s,
+    m/s), zero controls. Solver: ``multibody_dynamics_mode`` ("explicit" or "implicit"),
+    ``threads`` (Moco's ``parallel``; None: Moco's default, every hardware thread),
+    ``sparsity_detection`` (None: Moco's default "none"; "random", "initial-guess"),
+    ``ipopt_print_level`` (5: IPOPT's iteration lines in the log, summarized in the report
+    as ``last_inf_pr``, ``last_inf_du``, ``restoration_iterations``). Caps:
     ``max_iterations``, ``max_seconds`` (wall time of the solve). Returns the
-    solver report plus ``time``, ``coordinates`` and ``speeds`` (n_points, n_coordinates)
+    solver report (with ``threads``) plus ``time``, ``coordinates`` and ``speeds`` (n_points, n_coordinates)
     and ``actuator_forces`` (n_points, n_coordinates; pelvis ones are the residuals).
     """
     t_start = time.perf_counter()
@@ -298,8 +314,9 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
             act.setName(f"tau_{n}")
             strength = residual_optimal_force if n in residuals else joint_optimal_force
             act.setOptimalForce(float(strength))
-            act.setMinControl(-1e3 / strength if n in residuals else -10.0)
-            act.setMaxControl(1e3 / strength if n in residuals else 10.0)
+            bound = (residual_max_control or 1e3 / strength) if n in residuals else 10.0
+            act.setMinControl(-float(bound))
+            act.setMaxControl(float(bound))
             model.addForce(act)
         model.finalizeConnections()
         processor = opensim.ModelProcessor(model)
@@ -324,7 +341,8 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
             effort.setWeightForControl(f"/forceset/tau_{n}", float(
                 residual_effort_weight if n in residuals else joint_effort_weight))
         problem.addGoal(effort)
-        solver = _solver(study, mesh_intervals, tolerance, max_iterations)
+        solver = _solver(study, mesh_intervals, tolerance, max_iterations, ipopt_print_level,
+                         multibody_dynamics_mode, threads, sparsity_detection)
         guess = solver.createGuess()
         gt = _array(guess.getTimeMat()).ravel()
         for k, n in enumerate(names):
@@ -336,7 +354,8 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
         n_variables = _n_variables(guess)
         t0 = time.perf_counter()
         log = log_path or os.path.join(folder, "moco.log")
-        with _console_to(log), _time_cap(os.path.dirname(os.path.abspath(log)), max_seconds):
+        folder_of_log = os.path.dirname(os.path.abspath(log))
+        with console_to(log, folder_of_log), _time_cap(folder_of_log, max_seconds):
             solution = study.solve()
         solver_wall = time.perf_counter() - t0
         if not solution.success():
@@ -345,6 +364,7 @@ def track(model_path, coordinate_names, time_s, q, u, load_bodies, loads, *,
         speeds = _trajectory(solution, [paths[n] + "/speed" for n in names], "States")
         controls = _trajectory(solution, [f"/forceset/tau_{n}" for n in names], "Controls")
         report = _report(solution, solver_wall, time.perf_counter() - t_start, n_variables)
+        report.update(_iteration_summary(log), threads=_threads(threads))
     strength = np.array([residual_optimal_force if n in residuals else joint_optimal_force
                          for n in names])
     return dict(report, time=_array(solution.getTimeMat()).ravel(),
@@ -423,7 +443,8 @@ def inverse(model_path, muscle_names, coordinate_names, time_s, q, load_bodies, 
         study.set_max_iterations(int(max_iterations))
         t0 = time.perf_counter()
         log = log_path or os.path.join(folder, "moco.log")
-        with _console_to(log), _time_cap(os.path.dirname(os.path.abspath(log)), max_seconds):
+        folder_of_log = os.path.dirname(os.path.abspath(log))
+        with console_to(log, folder_of_log), _time_cap(folder_of_log, max_seconds):
             result = study.solve()
         solver_wall = time.perf_counter() - t0
         solution = result.getMocoSolution()
