@@ -171,3 +171,89 @@ def test_optimized_strength_and_assistive_torque_with_contact(synergy_contact):
     tau = cm.moments(d.coordinates, d.speeds, d.accelerations)
     np.testing.assert_allclose(moment + assist, tau[:, TOE], atol=1e-5)
     assert d.metrics["max_muscle_moment_error"] < 1e-5
+
+
+# ------------------------------------------------------------ fixed interventions (the challenge)
+EXO_KNOTS = [0.15, -0.05, 0.2, 0.0]             # N m on toe_angle at phases 0, 1/4, 1/2, 3/4
+ORTHOSIS = (0.8, 0.05)                          # N m/rad, rad
+STIMULATION = {"flexor": (0.12, [(0.2, 0.55)])}  # added excitation inside 20-55 % of the cycle
+
+
+def test_fixed_interventions_with_contact_are_kinetically_consistent(synergy_contact):
+    """A prescribed toe torque profile, an orthosis spring and stimulation of one muscle:
+    the numpy muscle moment from the design's activations plus the torque profile (linear
+    between its knots, periodic) plus ``-k (q - q0)`` at the design's angles equals the toe
+    moment of nmsm.dynamics' inverse dynamics with the springs' loads (root residuals
+    zero); the activations are the synergies' plus the stated excitation, within [0, 1]."""
+    from nmsm import dynamics
+
+    sc = synergy_contact
+    ref, tm, cm, muscles = sc["reference"], sc["model"], sc["contact"], sc["muscles"]
+    d = ocp.design(tm, sc["data"], ref, contact=cm, muscles=muscles,
+                   exoskeleton_torque={"toe_angle": EXO_KNOTS}, orthosis={"toe_angle": ORTHOSIS},
+                   stimulation=STIMULATION, show_progress=False)
+    assert d.solver["success"] and d.solver["max_constraint_violation"] < 1e-6
+    phase = (d.time - d.time[0]) / (d.time[-1] - d.time[0])
+    exo = np.interp(phase, [0, 0.25, 0.5, 0.75, 1.0], EXO_KNOTS + EXO_KNOTS[:1])
+    spring = -ORTHOSIS[0] * (d.coordinates[:, TOE] - ORTHOSIS[1])
+    np.testing.assert_allclose(d.metrics["intervention_moments"]["toe_angle"], exo + spring,
+                               atol=1e-9)
+    excitation = np.zeros((len(phase), 3))
+    excitation[(phase >= 0.2) & (phase < 0.55), 0] = 0.12
+    assert excitation[:, 0].sum() > 0.12 * 5                 # several nodes stimulated
+    np.testing.assert_allclose(d.activations, d.synergy_activations @ SYNERGY_WEIGHTS +
+                               excitation, atol=1e-9)
+    assert d.activations.min() >= -1e-6 and d.activations.max() <= 1 + 1e-6
+    moment = numpy_toe_moment(muscles, d.coordinates, d.speeds, d.activations, 1.0)
+    loads = cm.loads(d.coordinates, d.speeds)
+    tau = dynamics.skeleton(tm.skeleton.path).inverse_dynamics(
+        d.coordinates, d.speeds, d.accelerations,
+        [dict(body=b, force=loads[:, 9 * k:9 * k + 3], point=loads[:, 9 * k + 3:9 * k + 6],
+              torque=loads[:, 9 * k + 6:9 * k + 9]) for k, b in enumerate(cm.bodies)])
+    assert np.abs(tau[:, :3]).max() < 1e-5
+    np.testing.assert_allclose(moment + exo + spring, tau[:, TOE], atol=1e-5)
+    assert np.abs(exo + spring).max() > 0.1                  # the interventions matter
+    assert d.metrics["max_muscle_moment_error"] < 1e-5
+    assert d.settings["stimulation"] == {"flexor": [0.12, [[0.2, 0.55]]]}
+    assert d.settings["orthosis"] == {"toe_angle": list(ORTHOSIS)}
+
+
+def test_zero_interventions_reproduce_the_plain_design(synergy_contact):
+    """Zero torque knots, a zero-stiffness orthosis and zero-amplitude stimulation leave
+    the design (a weakened muscle, so it differs from the reference) unchanged to solver
+    tolerance."""
+    sc = synergy_contact
+    ref, tm, cm, muscles = sc["reference"], sc["model"], sc["contact"], sc["muscles"]
+    kw = dict(contact=cm, muscles=muscles, strength={"quadratic": 0.5}, show_progress=False)
+    plain = ocp.design(tm, sc["data"], ref, **kw)
+    zero = ocp.design(tm, sc["data"], ref, exoskeleton_torque={"toe_angle": [0.0] * 4},
+                      orthosis={"toe_angle": (0.0, 0.3)},
+                      stimulation={"extensor": (0.0, [(0.1, 0.9)])}, **kw)
+    assert plain.solver["success"] and zero.solver["success"]
+    assert np.abs(plain.synergy_activations - ref.synergy_activations).max() > 1e-3
+    np.testing.assert_allclose(zero.coordinates, plain.coordinates, atol=1e-6)
+    np.testing.assert_allclose(zero.synergy_activations, plain.synergy_activations, atol=1e-6)
+    np.testing.assert_allclose(zero.activations, plain.activations, atol=1e-6)
+    assert abs(zero.final_time - plain.final_time) < 1e-6
+    np.testing.assert_allclose(zero.metrics["intervention_moments"]["toe_angle"], 0.0)
+
+
+def test_fixed_intervention_input_errors(synergy_contact):
+    sc = synergy_contact
+    ref, tm, cm, data = sc["reference"], sc["model"], sc["contact"], sc["data"]
+    kw = dict(contact=cm, muscles=toe_muscles(), show_progress=False)
+    with pytest.raises(SettingsError, match="exoskeleton_torque: 'foot_ty' is not a "
+                                            "muscle-actuated coordinate"):
+        ocp.design(tm, data, ref, exoskeleton_torque={"foot_ty": [1.0, 0.0]}, **kw)
+    with pytest.raises(SettingsError, match="at least 2 finite knot values"):
+        ocp.design(tm, data, ref, exoskeleton_torque={"toe_angle": [1.0]}, **kw)
+    with pytest.raises(SettingsError, match=r"orthosis\['toe_angle'\]: the stiffness must"):
+        ocp.design(tm, data, ref, orthosis={"toe_angle": (-1.0, 0.0)}, **kw)
+    with pytest.raises(SettingsError, match="stimulation: 'soleus' is not a muscle"):
+        ocp.design(tm, data, ref, stimulation={"soleus": (0.1, [(0.0, 0.5)])}, **kw)
+    with pytest.raises(SettingsError, match=r"amplitude must lie within \[0, 1\], got 1.5"):
+        ocp.design(tm, data, ref, stimulation={"flexor": (1.5, [(0.0, 0.5)])}, **kw)
+    with pytest.raises(SettingsError, match="0 <= start < end <= 1, got \\(0.6, 0.4\\)"):
+        ocp.design(tm, data, ref, stimulation={"flexor": (0.1, [(0.6, 0.4)])}, **kw)
+    with pytest.raises(SettingsError, match="need muscles"):
+        ocp.design(tm, data, sc["tracking"], contact=cm, orthosis={"toe_angle": (1.0, 0.0)})

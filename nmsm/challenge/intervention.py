@@ -4,13 +4,15 @@ needs. Numerics only: arrays in, arrays out.
 The cycle phase ``phi`` in [0, 1) starts at the paretic heel strike. Sign conventions: the
 exoskeleton's torque is given plantarflexion positive; the model's ankle coordinate
 (``ankle_angle_r``) is dorsiflexion positive, so the moment on that coordinate is its
-negative. Units: N m, rad, rad/s, kg, s.
+negative. Units: N m, rad, rad/s, kg, s. The profiles' numerics are the design
+problem's (:mod:`nmsm.ocp.interventions`), so the scorer and the prediction agree.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..errors import DataError
+from ..ocp.interventions import orthosis_moment, periodic_profile, stimulation_excitation
 from .measures import positive_power
 from .submission import AFO, Exoskeleton
 
@@ -26,11 +28,7 @@ def cycle_phase(time, heel_strike, cycle_time):
 def exoskeleton_torque(exo: Exoskeleton, phase, body_mass):
     """Plantarflexion torque (N m) at ``phase``: the nodes (N m/kg) at phases k / n,
     linear in between, periodic (the last node joins the first), times ``body_mass``."""
-    nodes = np.asarray(exo.torque_per_kg, float)
-    n = len(nodes)
-    phase = np.mod(np.asarray(phase, float), 1.0)
-    knots = np.arange(n + 1) / n
-    return body_mass * np.interp(phase, knots, np.r_[nodes, nodes[0]])
+    return body_mass * periodic_profile(exo.torque_per_kg, phase)
 
 
 def exoskeleton_ankle_moment(exo: Exoskeleton, phase, body_mass):
@@ -52,26 +50,27 @@ def exoskeleton_positive_power(exo: Exoskeleton, time, ankle_speed, heel_strike,
 def afo_moment(afo: AFO, ankle_angle, body_mass):
     """The orthosis' passive moment (N m) on the ankle coordinate at ``ankle_angle`` (rad,
     dorsiflexion positive): ``-k m (q - q0)``, k per kg, q0 the neutral angle."""
-    q0 = np.deg2rad(afo.neutral_angle)
-    return -afo.stiffness_per_kg * body_mass * (np.asarray(ankle_angle, float) - q0)
+    return orthosis_moment(afo.stiffness_per_kg * body_mass, np.deg2rad(afo.neutral_angle),
+                           ankle_angle)
 
 
 def fes_excitation(channels, phase, muscle_names):
     """Added excitation (frames, muscles) of the FES ``channels`` at ``phase``: each
     channel's amplitude inside its windows ``[start, end)`` (% of the cycle), 0 outside;
     columns in the order of ``muscle_names`` (DataError for a channel's muscle not in it)."""
-    phase = np.mod(np.asarray(phase, float), 1.0) * 100.0
-    out = np.zeros((phase.size, len(muscle_names)))
     names = list(muscle_names)
     for ch in channels:
         if ch.muscle not in names:
             raise DataError(f"FES muscle '{ch.muscle}' is not a muscle of the prediction "
                             f"({len(names)} muscles)")
-        on = np.zeros(phase.size, bool)
-        for start, end in ch.windows:
-            on |= (phase >= start) & (phase < end)
-        out[on, names.index(ch.muscle)] += ch.amplitude
-    return out
+    return stimulation_excitation(stimulation(channels), phase, names)
+
+
+def stimulation(channels) -> dict:
+    """The ``stimulation`` argument of :func:`nmsm.ocp.design` for FES ``channels``:
+    {muscle: (amplitude, windows as fractions of the cycle)} (one channel per muscle)."""
+    return {ch.muscle: (float(ch.amplitude), [(a / 100.0, b / 100.0) for a, b in ch.windows])
+            for ch in channels}
 
 
 def strength_scales(strength_training: dict) -> dict:

@@ -14,6 +14,7 @@ from ..errors import DataError, SettingsError
 from .contact import contact_metrics, contact_start, floor_invariant_translations
 from .costs import cost_metrics, with_cost_terms
 from .data import GaitData, experimental_targets
+from .interventions import intervention_profiles, orthosis_moment
 from .muscles import MuscleActuation, muscle_coordinate_bounds
 from .problem import DEFAULTS, Problem
 from .results import (SynergyTrackingResult, TrackingResult, check_synergy_result,
@@ -23,9 +24,9 @@ from .transcription import periodic_interpolation, solve_collocation
 
 
 def _check_design_inputs(model, torque_limits, muscles, strength, strength_bounds,
-                         activation_effort_error, assistive_torques):
+                         activation_effort_error, assistive_torques, interventions=None):
     """SettingsError for torque limits on unknown coordinates or not (lower < upper), and
-    for muscle-based design variables without muscles."""
+    for muscle-based design variables or interventions without muscles."""
     for name, limits in torque_limits.items():
         if name not in model.actuated:
             raise SettingsError(f"torque_limits: '{name}' is not an actuated coordinate "
@@ -34,9 +35,10 @@ def _check_design_inputs(model, torque_limits, muscles, strength, strength_bound
             raise SettingsError(f"torque_limits['{name}'] must be (lower, upper) with "
                                 f"lower < upper, got {limits}")
     if muscles is None and (strength or strength_bounds or activation_effort_error or
-                            assistive_torques):
-        raise SettingsError("strength, strength_bounds, activation_effort_error and "
-                            "assistive_torques need muscles (a synergy-driven design)")
+                            assistive_torques or any((interventions or {}).values())):
+        raise SettingsError("strength, strength_bounds, activation_effort_error, "
+                            "assistive_torques, exoskeleton_torque, orthosis and stimulation "
+                            "need muscles (a synergy-driven design)")
 
 
 def design(model, data: GaitData, reference: TrackingResult, *, torque_limits=None,
@@ -47,7 +49,8 @@ def design(model, data: GaitData, reference: TrackingResult, *, torque_limits=No
            strength_bounds=None, synergy_activation_error=None,
            activation_effort_error=None, assistive_torques=None,
            assistive_nodes=6, contact=None, activation_target=None, activation_error=0.1,
-           metabolic_cost=None, extra_cost=None, extra_cost_weight=1.0) -> TrackingResult:
+           metabolic_cost=None, extra_cost=None, extra_cost_weight=1.0,
+           exoskeleton_torque=None, orthosis=None, stimulation=None) -> TrackingResult:
     """Design problem (treatment prediction): a changed actuator or muscle.
 
     With modeled foot contact (``contact``, as in :func:`verify`):
@@ -82,11 +85,27 @@ def design(model, data: GaitData, reference: TrackingResult, *, torque_limits=No
     ``metrics["strength"]`` holds every muscle's scale (optimized ones included) and
     ``metrics["assistive_torques"]`` the assistive torques at the nodes (N m).
 
+    Fixed interventions (synergy-driven; not design variables): ``exoskeleton_torque``
+    {muscle-actuated coordinate: knot values (N m, in the coordinate's positive
+    direction)}, a prescribed torque periodic piecewise linear through equally spaced knots
+    over the cycle (phase 0 = the reference's start), added to the muscle moments;
+    ``orthosis`` {muscle-actuated coordinate: (stiffness N m/rad, neutral angle rad)}, a
+    passive moment ``-k (q - q0)`` added there; ``stimulation`` {muscle: (amplitude,
+    [(start, end), ...])} an excitation added to the synergies' inside the windows
+    (fractions of the cycle), activations still within [0, 1] (not with
+    ``metabolic_cost``). ``metrics["intervention_moments"]`` holds each coordinate's
+    exoskeleton plus orthosis moment at the nodes (N m).
+
     ``activation_target``/``activation_error`` and ``metabolic_cost`` (synergy-driven),
     ``extra_cost``/``extra_cost_weight``: the optional cost terms of :func:`track`. With
     ``metabolic_cost`` the design trades the change of the controls against the muscles'
     metabolic cost per distance (at the reference's mean speed) or per time.
     """
+    interventions = dict(exoskeleton_torque=exoskeleton_torque, orthosis=orthosis,
+                         stimulation=stimulation)
+    if stimulation and metabolic_cost is not None:
+        raise SettingsError("metabolic_cost is not available with stimulation (the "
+                            "metabolic model sees the synergies' excitation only)")
     if contact is not None:  # modeled foot contact: reactions from the spring grids
         if activation_target is not None or metabolic_cost is not None or \
                 extra_cost is not None:
@@ -101,13 +120,14 @@ def design(model, data: GaitData, reference: TrackingResult, *, torque_limits=No
             muscles=muscles, strength=strength, strength_bounds=strength_bounds,
             synergy_activation_error=synergy_activation_error,
             activation_effort_error=activation_effort_error,
-            assistive_torques=assistive_torques, assistive_nodes=assistive_nodes)
+            assistive_torques=assistive_torques, assistive_nodes=assistive_nodes,
+            **interventions)
     model = model if isinstance(model, TorqueDrivenModel) else \
         TorqueDrivenModel(model, data.load_bodies)
     s = reference.settings
     torque_limits = dict(torque_limits or {})
     _check_design_inputs(model, torque_limits, muscles, strength, strength_bounds,
-                         activation_effort_error, assistive_torques)
+                         activation_effort_error, assistive_torques, interventions)
     N = int(s["mesh_intervals"])
     if reference.coordinate_names != model.free:
         raise DataError("the reference result was made with other free coordinates")
@@ -151,7 +171,7 @@ def design(model, data: GaitData, reference: TrackingResult, *, torque_limits=No
         spec, muscles, muscle_settings = _synergy_design_spec(
             spec, model, reference, muscles, strength, strength_bounds,
             synergy_activation_error, activation_effort_error, assistive_torques,
-            assistive_nodes)
+            assistive_nodes, interventions)
     spec, cost_settings = with_cost_terms(spec, model, data, exp["phase"], muscles,
                                           activation_target, activation_error, metabolic_cost,
                                           extra_cost, extra_cost_weight)
@@ -181,7 +201,7 @@ def design(model, data: GaitData, reference: TrackingResult, *, torque_limits=No
 
 def _synergy_design_spec(spec, model, reference, muscles, strength, strength_bounds,
                          synergy_activation_error, activation_effort_error,
-                         assistive_torques=None, assistive_nodes=6):
+                         assistive_torques=None, assistive_nodes=6, interventions=None):
     """The synergy-driven additions to a design spec: (spec, muscles with the fixed
     strength scales, settings to record)."""
     check_synergy_result(reference, model, muscles, "a synergy-driven design", "reference")
@@ -217,6 +237,8 @@ def _synergy_design_spec(spec, model, reference, muscles, strength, strength_bou
                                 f"(N m), got {bound}")
     if assist and int(assistive_nodes) < 2:
         raise SettingsError(f"assistive_nodes must be at least 2, got {assistive_nodes}")
+    torques, springs, excitation, intervention_settings = intervention_profiles(
+        muscles, spec.phase, **(interventions or {}))
     variables = list(bounds)
     guess = np.array([[min(max(muscles.strength.get(m, 1.0), bounds[m][0]), bounds[m][1])
                        for m in variables]])
@@ -228,6 +250,7 @@ def _synergy_design_spec(spec, model, reference, muscles, strength, strength_bou
         strength_bounds=np.array([bounds[m] for m in variables], dtype=float).reshape(-1, 2),
         activation_effort_error=activation_effort_error,
         assistive_torques=assist, assistive_nodes=int(assistive_nodes),
+        prescribed_torques=torques, orthoses=springs, added_excitation=excitation,
         coordinate_bounds=muscle_coordinate_bounds(model, muscles, reference.coordinates),
         guess=dict(spec.guess, c=reference.synergy_activations,
                    **({"strength": guess} if variables else {}),
@@ -237,7 +260,8 @@ def _synergy_design_spec(spec, model, reference, muscles, strength, strength_bou
                     strength_bounds={k: list(map(float, v)) for k, v in bounds.items()},
                     synergy_activation_error=float(synergy_activation_error),
                     activation_effort_error=activation_effort_error,
-                    assistive_torques=assist, assistive_nodes=int(assistive_nodes))
+                    assistive_torques=assist, assistive_nodes=int(assistive_nodes),
+                    **intervention_settings)
     return spec, muscles, settings
 
 
@@ -248,7 +272,8 @@ def design_with_contact(model, data: GaitData, reference: TrackingResult, contac
                         results_dir=None, resume=True, show_progress=True, muscles=None,
                         strength=None, strength_bounds=None, synergy_activation_error=None,
                         activation_effort_error=None, assistive_torques=None,
-                        assistive_nodes=6) -> TrackingResult:
+                        assistive_nodes=6, exoskeleton_torque=None, orthosis=None,
+                        stimulation=None) -> TrackingResult:
     """Design with modeled foot contact (``design(..., contact=...)``).
 
     ``torque_limits``: {actuated coordinate: (lower, upper)} N m. The joint torques (the
@@ -274,15 +299,18 @@ def design_with_contact(model, data: GaitData, reference: TrackingResult, contac
     [0, 1], pelvis residuals zero, periodicity, same mean forward speed, free final time,
     ground reactions from the springs (so contact phases and temporal symmetry may
     change). ``strength``, ``strength_bounds``, ``activation_effort_error``,
-    ``assistive_torques`` and ``assistive_nodes`` as in :func:`design`; the coordinates the
+    ``assistive_torques``, ``assistive_nodes``, ``exoskeleton_torque``, ``orthosis`` and
+    ``stimulation`` as in :func:`design`; the coordinates the
     muscles span stay within the surrogate's fitted box. Returns a
     :class:`SynergyTrackingResult` with ``metrics["strength"]`` (and
     ``metrics["assistive_torques"]``). Raises SolverError when IPOPT does not converge.
     """
+    interventions = dict(exoskeleton_torque=exoskeleton_torque, orthosis=orthosis,
+                         stimulation=stimulation)
     model = model if isinstance(model, TorqueDrivenModel) else \
         TorqueDrivenModel(model, data.load_bodies)
     _check_design_inputs(model, torque_limits, muscles, strength, strength_bounds,
-                         activation_effort_error, assistive_torques)
+                         activation_effort_error, assistive_torques, interventions)
     contact, s, N = contact_start(model, reference, contact, "reference")
     exp = experimental_targets(model, data, N, s["contact_threshold"])
     errors = {key: s.get(key, DEFAULTS[key]) for key in ("moment_error", "force_error",
@@ -322,7 +350,7 @@ def design_with_contact(model, data: GaitData, reference: TrackingResult, contac
         spec, muscles, muscle_settings = _synergy_design_spec(
             spec, model, reference, muscles, strength, strength_bounds,
             synergy_activation_error, activation_effort_error, assistive_torques,
-            assistive_nodes)
+            assistive_nodes, interventions)
         spec = replace(spec, target_period=None)   # targets by normalized time (phase)
     sol = solve_collocation(model, spec, "design", results_dir, resume=resume,
                             show_progress=show_progress)
@@ -364,14 +392,32 @@ def synergy_design_result(result: TrackingResult, model, spec, muscles: MuscleAc
                             muscles.synergy_weights, muscles.pennation,
                             dict(muscles.strength, **optimized))
     result = synergy_result(result, model, final, sol, spec.synergy_target)
+    if spec.added_excitation is not None:   # activations include the stimulation
+        moments, activations = final.evaluate(model, sol["q"], sol["u"], sol["c"],
+                                              spec.added_excitation)
+        result.muscle_moments, result.activations = moments, activations
+        result.metrics["max_activation"] = float(activations.max())
+        result.metrics["min_activation"] = float(activations.min())
     result.metrics["strength"] = dict(zip(final.muscle_names,
                                           final.strength_vector().tolist()))
+    n = len(spec.phase)
+    added = {c: np.zeros(n) for c in muscles.coordinates}
     if spec.assistive_torques:
         B = periodic_interpolation(spec.phase, spec.assistive_nodes)
         assist = {c: B @ sol["assist"][:, k] for k, c in enumerate(spec.assistive_torques)}
         result.metrics["assistive_torques"] = {c: v.tolist() for c, v in assist.items()}
-        total = result.muscle_moments + np.column_stack(
-            [assist.get(c, np.zeros(len(B))) for c in muscles.coordinates])
+        for c, v in assist.items():
+            added[c] = added[c] + v
+    fixed = {c: np.asarray(spec.prescribed_torques.get(c, np.zeros(n)), dtype=float) +
+             (orthosis_moment(*spec.orthoses[c], sol["q"][:, model.index[c]])
+              if c in spec.orthoses else 0.0)
+             for c in sorted(set(spec.prescribed_torques) | set(spec.orthoses))}
+    if fixed:
+        result.metrics["intervention_moments"] = {c: v.tolist() for c, v in fixed.items()}
+        for c, v in fixed.items():
+            added[c] = added[c] + v
+    if spec.assistive_torques or fixed or spec.added_excitation is not None:
+        total = result.muscle_moments + np.column_stack([added[c] for c in muscles.coordinates])
         ids = [model.actuated_index[model.actuated.index(c)] for c in muscles.coordinates]
         result.metrics["max_muscle_moment_error"] = float(
             np.abs(total - sol["tau_id"][:, ids]).max())

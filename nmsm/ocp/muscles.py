@@ -121,11 +121,14 @@ class MuscleActuation:
             raise ModelError(f"muscle-actuated coordinates {not_actuated} are not actuated "
                              f"coordinates of {model.skeleton.path}")
 
-    def casadi_function(self, model: "TorqueDrivenModel", variable_strength=()) -> ca.Function:
+    def casadi_function(self, model: "TorqueDrivenModel", variable_strength=(),
+                        added_excitation=False) -> ca.Function:
         """Function (q, u, c) -> (muscle moments on :attr:`coordinates` (N m), activations)
         of one node; q, u the model's free coordinates and speeds. Tendon forces are scaled
         by :attr:`strength`; with ``variable_strength`` (muscle names) the function takes a
-        fourth input, the strength scales of those muscles (replacing their fixed ones)."""
+        further input, the strength scales of those muscles (replacing their fixed ones);
+        with ``added_excitation`` a last input ``e`` (n_muscles), an excitation added to
+        the synergies' (e.g. electrical stimulation): ``a = W^T c + e``."""
         from ..muscle import muscle_tendon_force
 
         self.check(model)
@@ -134,6 +137,9 @@ class MuscleActuation:
         cols = [model.index[n] for n in self.surrogate.coordinate_names]
         length, arms, velocity = self.surrogate.casadi_functions()["geometry"](q[cols], u[cols])
         activation = ca.DM(self.synergy_weights.T) @ c
+        e = ca.SX.sym("e", len(self.muscle_names))
+        if added_excitation:
+            activation = activation + e
         force = muscle_tendon_force(activation.T, length.T, velocity.T, self.parameters,
                                     self.pennation)
         scale = ca.SX(ca.DM(self.strength_vector()))
@@ -148,15 +154,22 @@ class MuscleActuation:
                 scale[self.muscle_names.index(m)] = s[k]
             inputs.append(s)
             names.append("strength")
+        if added_excitation:
+            inputs.append(e)
+            names.append("e")
         moments = arms.T @ (force.T * scale)
         rows = [self.surrogate.coordinate_names.index(n) for n in self.coordinates]
         return ca.Function("muscle_moments", inputs, [moments[rows], activation],
                            names, ["moments", "activations"])
 
-    def evaluate(self, model, q, u, c):
-        """Muscle moments (n, n_coordinates) and activations (n, n_muscles) at nodes."""
-        f = self.casadi_function(model).map(np.atleast_2d(q).shape[0])
-        moments, activation = f(np.atleast_2d(q).T, np.atleast_2d(u).T, np.atleast_2d(c).T)
+    def evaluate(self, model, q, u, c, added_excitation=None):
+        """Muscle moments (n, n_coordinates) and activations (n, n_muscles) at nodes;
+        ``added_excitation`` (n, n_muscles) adds to the synergies' excitation."""
+        extra = () if added_excitation is None else (np.atleast_2d(added_excitation).T,)
+        f = self.casadi_function(model, added_excitation=bool(extra)).map(
+            np.atleast_2d(q).shape[0])
+        moments, activation = f(np.atleast_2d(q).T, np.atleast_2d(u).T, np.atleast_2d(c).T,
+                                *extra)
         return np.asarray(moments).T, np.asarray(activation).T
 
 

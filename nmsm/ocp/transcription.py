@@ -219,10 +219,17 @@ def constraints(model: TorqueDrivenModel, spec: Problem, v: Variables) -> Constr
     if muscles is not None:
         # kinetic consistency: muscle moments = the joint torques (= inverse dynamics)
         rows = [model.actuated.index(cname) for cname in muscles.coordinates]
-        muscle_function = muscles.casadi_function(model, spec.strength_variables)
+        stimulated = spec.added_excitation is not None
+        muscle_function = muscles.casadi_function(model, spec.strength_variables, stimulated)
         strength_args = (ca.repmat(v.V["strength"], 1, N + 1),) if spec.strength_variables else ()
+        # electrical stimulation adds to the synergy excitation
+        excitation = (ca.DM(np.asarray(spec.added_excitation, dtype=float).T),) \
+            if stimulated else ()
         moments, activation = muscle_function.map(N + 1, "thread", 2)(q, u, c_syn,
-                                                                     *strength_args)
+                                                                     *strength_args,
+                                                                     *excitation)
+        if spec.prescribed_torques or spec.orthoses:
+            moments = moments + _fixed_moments(model, spec, q, muscles.coordinates)
         if spec.assistive_torques:
             # assistive torques (e.g. an exoskeleton) add to the muscle moments
             at_nodes = v.V["assist"] @ ca.DM(periodic_interpolation(spec.phase,
@@ -235,6 +242,20 @@ def constraints(model: TorqueDrivenModel, spec: Problem, v: Variables) -> Constr
         add(activation, "activation", 0.0, 1.0)
         out.activation, out.strength_args = activation, strength_args
     return out
+
+
+def _fixed_moments(model, spec: Problem, q, coordinates):
+    """The fixed interventions' moments on the muscle ``coordinates`` at the nodes (N m):
+    prescribed torques (a profile over the cycle) plus orthoses' ``-k (q - q0)``."""
+    rows = []
+    for cname in coordinates:
+        row = ca.DM(np.asarray(spec.prescribed_torques.get(
+            cname, np.zeros(spec.n_intervals + 1)), dtype=float)).T
+        if cname in spec.orthoses:
+            stiffness, neutral = spec.orthoses[cname]
+            row = row - stiffness * (q[model.index[cname], :] - neutral)
+        rows.append(row)
+    return ca.vertcat(*rows)
 
 
 def cost(model: TorqueDrivenModel, spec: Problem, v: Variables, cons: Constraints):
