@@ -141,6 +141,14 @@ class _Checker:
             return None
         return value
 
+    def table(self, value, key, fields):
+        """``value`` if it is a table (its keys checked: exactly ``fields``), else None."""
+        if not isinstance(value, dict):
+            self.bad(key, f"must be a table ([{key}])")
+            return None
+        self.keys(value, key, fields, fields)
+        return value
+
     def tables(self, value, key, limit, what):
         if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
             self.bad(key, f"must be an array of tables ([[{key}]] entries)")
@@ -153,10 +161,8 @@ class _Checker:
 
 def _exoskeleton(c: _Checker, table):
     L = c.limits
-    if not isinstance(table, dict):
-        c.bad("exoskeleton", "must be a table ([exoskeleton])")
+    if c.table(table, "exoskeleton", ("torque_per_kg",)) is None:
         return None
-    c.keys(table, "exoskeleton", ("torque_per_kg",), ("torque_per_kg",))
     nodes = table.get("torque_per_kg")
     if nodes is None:
         return None
@@ -248,11 +254,8 @@ def _strength(c: _Checker, value):
 
 def _afo(c: _Checker, table):
     L = c.limits
-    if not isinstance(table, dict):
-        c.bad("afo", "must be a table ([afo])")
+    if c.table(table, "afo", ("stiffness_per_kg", "neutral_angle")) is None:
         return None
-    c.keys(table, "afo", ("stiffness_per_kg", "neutral_angle"),
-           ("stiffness_per_kg", "neutral_angle"))
     k = c.number(table["stiffness_per_kg"], "afo.stiffness_per_kg", 0.0, L.afo_max_stiffness,
                  "AFO rotational stiffness, N m/rad/kg", low_open=True) \
         if "stiffness_per_kg" in table else None
