@@ -3,13 +3,16 @@
 - ``nmsm challenge template``: print a commented submission file;
 - ``nmsm challenge check SUB.toml``: read a submission with the strict schema, print its
   parsed intervention (JSON) or every reason it is rejected (exit status 1);
-- ``nmsm challenge evaluate SUB.toml --predictor MODULE:FUNCTION [--results OUT]
+- ``nmsm challenge evaluate SUB.toml [--predictor MODULE:FUNCTION] [--results OUT]
   [--time-limit S]``: predict the baseline and the submission in this process, print the
   score card (JSON; also OUT/<stem>/score_card.json, default OUT = results next to SUB);
-- ``nmsm challenge score DIR --predictor MODULE:FUNCTION [--results OUT]
+- ``nmsm challenge score DIR [--predictor MODULE:FUNCTION] [--results OUT]
   [--scheduler ADDRESS|serial] [--workers N] [--time-limit S]``: score every submission
   in DIR on dask.distributed (a LocalCluster of N workers by default) and write the score
   cards and the leaderboard into OUT (default DIR/results).
+
+The predictor is the official one (:data:`nmsm.challenge.predictor.DEFAULT_PREDICTOR`)
+unless ``--predictor`` names another (an organizer's test stand-in).
 """
 from __future__ import annotations
 
@@ -20,16 +23,18 @@ from pathlib import Path
 
 from ..errors import NmsmError
 
-USAGE = ("usage: nmsm challenge template | check SUB.toml | evaluate SUB.toml --predictor "
-         "MODULE:FUNCTION [--results OUT] [--time-limit S] | score DIR --predictor "
-         "MODULE:FUNCTION [--results OUT] [--scheduler ADDRESS|serial] [--workers N] "
+USAGE = ("usage: nmsm challenge template | check SUB.toml | evaluate SUB.toml [--predictor "
+         "MODULE:FUNCTION] [--results OUT] [--time-limit S] | score DIR [--predictor "
+         "MODULE:FUNCTION] [--results OUT] [--scheduler ADDRESS|serial] [--workers N] "
          "[--time-limit S]")
 
 
 def _options(command, rest):
     parser = argparse.ArgumentParser(prog=f"nmsm challenge {command}")
     parser.add_argument("path")
-    parser.add_argument("--predictor", required=True)
+    from .predictor import DEFAULT_PREDICTOR
+
+    parser.add_argument("--predictor", default=DEFAULT_PREDICTOR)
     parser.add_argument("--results", default=None)
     parser.add_argument("--time-limit", type=float, default=None)
     if command == "score":

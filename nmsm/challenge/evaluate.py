@@ -25,7 +25,7 @@ from .. import batch
 from ..errors import SettingsError, SolverError
 from ..runtime import atomic_write, write_json
 from .measures import MEASURES, SYMMETRY_MEASURES
-from .predictor import load_predictor, predict_entry
+from .predictor import DEFAULT_PREDICTOR, load_predictor, predict_entry
 from .score import ScoreCard, score
 from .submission import SubmissionError, read_submission, read_submissions
 
@@ -93,7 +93,8 @@ def _entries(accepted, rejected, results_dir, predictor, **batch_options):
     return cards, baseline, run.records
 
 
-def evaluate_submission(path, results_dir, predictor: str, *, time_limit=None,
+def evaluate_submission(path, results_dir, predictor: str = DEFAULT_PREDICTOR, *,
+                        time_limit=None,
                         show_progress=True) -> ScoreCard:
     """Score one submission file against the baseline, both predicted in this process
     one after another (folders ``<results>/baseline`` and ``<results>/<file stem>``, the
@@ -109,7 +110,8 @@ def evaluate_submission(path, results_dir, predictor: str, *, time_limit=None,
     return card
 
 
-def score_submissions(submissions_dir, results_dir, predictor: str, *, scheduler=None,
+def score_submissions(submissions_dir, results_dir, predictor: str = DEFAULT_PREDICTOR, *,
+                      scheduler=None,
                       n_workers=2, client=None, time_limit=None,
                       show_progress=True) -> Leaderboard:
     """Score every submission in ``submissions_dir`` (see the module docstring).

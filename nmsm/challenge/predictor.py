@@ -9,6 +9,10 @@ from pathlib import Path
 from ..errors import DataError, SettingsError
 from .measures import MEASURES
 
+#: the official predictor (:func:`nmsm.challenge.prediction.predict`): the design problem
+#: with modeled contact on the challenge subject; ``--predictor`` names another for tests
+DEFAULT_PREDICTOR = "nmsm.challenge.prediction:predict"
+
 
 def load_predictor(name: str):
     """The function named ``"module:function"``; SettingsError naming it when absent."""
