@@ -69,7 +69,7 @@ def test_heel_strike_phase_interpolates_the_threshold_crossing():
 
 
 def test_a_prediction_that_does_not_converge_scores_nothing(monkeypatch, tmp_path):
-    monkeypatch.setattr(P, "prediction_setup", lambda subject=None: _setup())
+    monkeypatch.setattr(P, "prediction_setup", lambda subject=None, cache_folder=None: _setup())
 
     def fail(setup, intervention=None, results_dir=None):
         raise SolverError("IPOPT Maximum_Iterations_Exceeded")

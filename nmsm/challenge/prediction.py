@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import time as _time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from .. import gait
+from ..cache import cached
 from ..errors import DataError, SolverError
 from . import intervention as I
 from .measures import gait_measures
@@ -45,11 +47,11 @@ class Setup:
     heel_strike_phase: float
 
 
-def impaired_tracking(subject: ChallengeSubject, model, data, contact):
+def impaired_tracking(subject: ChallengeSubject, model, data, contact, cache_folder=None):
     """The impaired subject's synergy-driven tracking with modeled contact (merged
-    synergies tracking their activations, unweakened muscles), cached by subject version."""
+    synergies tracking their activations, unweakened muscles), cached by subject version
+    in ``cache_folder`` (default ``NMSM_CACHE_DIR``; none: computed)."""
     from .. import ocp
-    from ..cache import cached
 
     b = subject.settings["baseline"]
     unweakened = subject.muscles.with_strength({m: 1.0 / s for m, s in
@@ -62,7 +64,7 @@ def impaired_tracking(subject: ChallengeSubject, model, data, contact):
                          coordinate_error_deg=1.5)
 
     return cached("challenge_reference", {"version": subject.version}, compute,
-                  files=subject_files(subject.folder))
+                  files=subject_files(subject.folder), folder=cache_folder)
 
 
 def heel_strike_phase(result, side=PARETIC_SIDE, threshold=EVENT_THRESHOLD) -> float:
@@ -78,16 +80,21 @@ def heel_strike_phase(result, side=PARETIC_SIDE, threshold=EVENT_THRESHOLD) -> f
     return float(t[i] + (threshold - fy[i]) / (fy[i + 1] - fy[i]) * (t[i + 1] - t[i]))
 
 
-def prediction_setup(subject=None) -> Setup:
-    """The :class:`Setup` of ``subject`` (default the shipped one)."""
+def prediction_setup(subject=None, cache_folder=None) -> Setup:
+    """The :class:`Setup` of ``subject`` (default the shipped one); the foot contact
+    calibration and the reference are computed once per ``cache_folder`` (default
+    ``NMSM_CACHE_DIR``; none: every call), under a lock (parallel entries wait)."""
     from .. import ocp
     from ..model import Model
 
     subject = subject or load_subject()
     model_path, data = ocp.load_sample_gait_data()
     model = ocp.TorqueDrivenModel(model_path, data.load_bodies)
-    contact = ocp.ContactModel(model, ocp.sample_foot_contact(quick=True))
-    reference = impaired_tracking(subject, model, data, contact)
+    gcp = cached("challenge_foot_contact", {"version": subject.version, "quick": True},
+                 lambda: ocp.sample_foot_contact(quick=True),
+                 files=subject_files(subject.folder), folder=cache_folder)
+    contact = ocp.ContactModel(model, gcp)
+    reference = impaired_tracking(subject, model, data, contact, cache_folder)
     return Setup(subject, model, data, contact, reference, Model.load(model_path).mass,
                  heel_strike_phase(reference))
 
@@ -171,10 +178,13 @@ def result_measures(setup: Setup, result, intervention=None) -> dict:
 
 def predict(folder, intervention) -> dict:
     """The organizer's predictor (the default of ``nmsm challenge evaluate|score``): the
-    gait of the shipped subject with ``intervention``; non-convergence scores nothing and
-    says so."""
+    gait of the shipped subject with ``intervention``, the result in ``folder``; the subject
+    set-up shared by the entries in ``folder``'s parent (``_subject``), or
+    ``NMSM_CACHE_DIR`` when set; non-convergence scores nothing and says so."""
+    from ..cache import cache_dir
+
     t0 = _time.perf_counter()
-    setup = prediction_setup()
+    setup = prediction_setup(cache_folder=cache_dir() or Path(folder).parent / "_subject")
     try:
         result = predict_gait(setup, intervention, results_dir=folder)
     except SolverError as exc:
