@@ -76,3 +76,13 @@ def test_merging_co_activated_synergies_is_exact():
     assert vaf == pytest.approx(1.0, abs=1e-12)
     _, _, vaf = S.merge_synergies(W, np.column_stack([a, b, b, a]))
     assert vaf < 0.999
+
+
+def test_the_challenge_version_names_the_shipped_subject():
+    """A change of the subject files changes their hash, which no longer matches the one
+    the current challenge version records: the subject cannot change without a new
+    version."""
+    from nmsm.challenge.rules import CHALLENGE_VERSION, SUBJECT_VERSIONS
+
+    assert S.subject_version() == SUBJECT_VERSIONS[CHALLENGE_VERSION]
+    assert S.load_subject().version == SUBJECT_VERSIONS[CHALLENGE_VERSION]

@@ -13,6 +13,10 @@ from dataclasses import dataclass
 #: the version of the challenge (subject, rules, score formula) this kit implements
 CHALLENGE_VERSION = 1
 
+#: the challenge subject (:func:`nmsm.challenge.subject.subject_version`, a hash of its
+#: files) each version was made with: a changed subject needs a new version
+SUBJECT_VERSIONS = {1: "0e20ebacf51c8e41"}
+
 #: the paretic side: the side of the sample model that has muscles
 PARETIC_SIDE = "r"
 
