@@ -86,3 +86,14 @@ def test_the_challenge_version_names_the_shipped_subject():
 
     assert S.subject_version() == SUBJECT_VERSIONS[CHALLENGE_VERSION]
     assert S.load_subject().version == SUBJECT_VERSIONS[CHALLENGE_VERSION]
+
+
+def test_the_shipped_entries_pass_the_schema():
+    from nmsm.challenge import read_submissions
+
+    accepted, rejected = read_submissions(S.subject_folder() / "entries")
+    assert rejected == {} and sorted(accepted) == ["exoskeleton", "fes", "none"]
+    none, exo, fes = accepted["none"], accepted["exoskeleton"], accepted["fes"]
+    assert none.exoskeleton is None and not none.fes and none.afo is None
+    assert max(exo.exoskeleton.torque_per_kg) == 0.2 and not exo.fes
+    assert [ch.muscle for ch in fes.fes] == ["soleus_r", "tibant_r"] and fes.exoskeleton is None
