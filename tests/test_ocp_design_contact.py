@@ -257,3 +257,19 @@ def test_fixed_intervention_input_errors(synergy_contact):
         ocp.design(tm, data, ref, stimulation={"flexor": (0.1, [(0.6, 0.4)])}, **kw)
     with pytest.raises(SettingsError, match="need muscles"):
         ocp.design(tm, data, sc["tracking"], contact=cm, orthosis={"toe_angle": (1.0, 0.0)})
+
+
+def test_a_design_with_interventions_is_deterministic(synergy_contact):
+    """The challenge's prediction is this design from a fixed start with fixed solver
+    settings: solved twice, the same solution (to 1e-9, the score's 1e-6 with margin)."""
+    sc = synergy_contact
+    ref, tm, cm, muscles = sc["reference"], sc["model"], sc["contact"], sc["muscles"]
+    kw = dict(contact=cm, muscles=muscles, exoskeleton_torque={"toe_angle": EXO_KNOTS},
+              orthosis={"toe_angle": ORTHOSIS}, stimulation=STIMULATION,
+              strength={"extensor": 0.7}, show_progress=False)
+    first, second = (ocp.design(tm, sc["data"], ref, **kw) for _ in range(2))
+    assert first.solver["iterations"] == second.solver["iterations"]
+    for name in ("coordinates", "synergy_activations", "activations", "ground_reactions"):
+        np.testing.assert_allclose(getattr(second, name), getattr(first, name), rtol=0,
+                                   atol=1e-9, err_msg=name)
+    assert abs(first.final_time - second.final_time) < 1e-9
