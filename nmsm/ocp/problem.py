@@ -57,9 +57,9 @@ class Problem:
     activation_effort_error: float | None = None   # cost mean((a / e_a)^2) over muscles, nodes
     assistive_torques: dict = field(default_factory=dict)   # muscle coordinate -> bound (N m)
     assistive_nodes: int = 6                   # periodic piecewise-linear knots over the cycle
-    prescribed_torques: dict = field(default_factory=dict)   # muscle coordinate -> (N+1,) N m, fixed
-    orthoses: dict = field(default_factory=dict)   # muscle coordinate -> (stiffness N m/rad, neutral rad)
-    added_excitation: np.ndarray | None = None  # (N+1, n_muscles) added to the synergies' excitation
+    prescribed_torques: dict = field(default_factory=dict)   # muscle coordinate -> (N+1,) N m
+    orthoses: dict = field(default_factory=dict)   # muscle coordinate -> (k N m/rad, q0 rad)
+    added_excitation: np.ndarray | None = None    # (N+1, n_muscles), added to W^T c
     activation_target: np.ndarray | None = None   # (N+1, n_tracked) muscle activations
     activation_tracked: list = field(default_factory=list)   # muscle indices tracked
     activation_error: float = 1.0              # allowable activation error
