@@ -234,7 +234,7 @@ def test_the_template_and_check_commands(tmp_path, capsys):
     assert err.startswith(f"nmsm challenge: error: {path}: submission rejected: key "
                           "'afo.stiffness_per_kg' = 9 is out of range")
     assert cli_main([]) == 1 and "usage: nmsm challenge template" in capsys.readouterr().err
-    assert cli_main(["score", str(tmp_path)]) == 1
+    assert cli_main(["score"]) == 1          # no folder (the predictor has a default)
     assert "usage:" in capsys.readouterr().err
     assert cli_main(["score", str(tmp_path / "none"), "--predictor", "a:b"]) == 1
     assert "no such folder of submissions" in capsys.readouterr().err
