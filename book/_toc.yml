@@ -11,6 +11,7 @@ chapters:
   - file: notebooks/06_tracking_optimization
   - file: notebooks/07_design_optimization
   - file: notebooks/08_metabolic_cost
+  - file: notebooks/08a_compliant_tendons_and_minimum_energy
   - file: notebooks/09_pelvic_sarcoma_study
   - file: notebooks/speed
   - file: book/references

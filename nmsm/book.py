@@ -36,9 +36,35 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-from .errors import NmsmError
+from .errors import DataError, NmsmError
 
 REPO = Path(__file__).resolve().parent.parent
+
+def glue(name: str, value, display: bool = False) -> None:
+    """Record ``value`` under ``name`` for a chapter's text (myst-nb's ``glue``), as a plain
+    Python value: a NumPy scalar or one-element array becomes a Python ``float``/``int``/
+    ``bool``, so that ``{glue:text}`name:.2f``` formats it and the page shows ``1.23``, not
+    ``np.float64(1.23)``; strings and Python numbers pass unchanged. ``display=False`` (the
+    default) keeps the value out of the cell's output. A value with more than one element
+    raises :class:`~nmsm.errors.DataError` naming the glue name."""
+    from myst_nb import glue as myst_glue
+
+    myst_glue(name, plain_value(name, value), display=display)
+
+
+def plain_value(name: str, value):
+    """``value`` as the Python scalar :func:`glue` records (see there); ``name`` is the glue
+    name, quoted in the error for a value that is not one number or string."""
+    if type(value) in (str, bool, int, float):   # np.float64 is a float subclass: converted
+        return value
+    import numpy as np
+
+    array = np.asarray(value)
+    if array.size != 1 or array.dtype == object:
+        raise DataError(f"glue '{name}': a chapter's text quotes one number or string, "
+                        f"not a value of shape {array.shape} and type {type(value).__name__}")
+    return array.reshape(()).item()
+
 
 #: execution budget of one chapter, seconds per second of calibration-loop time
 CHAPTER_BUDGET_PER_LOOP_SECOND = 120.0

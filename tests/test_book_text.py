@@ -19,7 +19,9 @@ import pytest
 from nmsm import book
 
 ROOT = Path(__file__).resolve().parent.parent
-CHAPTERS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+#: the chapters NN_*.ipynb and their advanced pages NNa_*.ipynb (chapter "NA", glue names chNa_)
+CHAPTERS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb")) + \
+    sorted((ROOT / "notebooks").glob("[0-9][0-9][a-z]_*.ipynb"))
 PAGES = sorted((ROOT / "book").glob("*.md"))
 #: the book's other notebook pages (the workshop, the speed page)
 NOTEBOOK_PAGES = sorted(set((ROOT / "book").glob("*.ipynb")) | set((ROOT / "notebooks").glob("*.ipynb"))
@@ -42,6 +44,12 @@ TRACES = {
     "a source file path": r"\bnmsm/[\w/]*\.py\b",
     "TODO": r"\btodo\b",
 }
+
+
+def _chapter_number(path):
+    """(number, letter) of a chapter file: 08_x -> (8, ""), 08a_x -> (8, "a")."""
+    m = re.match(r"(\d\d)([a-z]?)_", path.name)
+    return int(m.group(1)), m.group(2)
 
 
 def _cells(path):
@@ -159,9 +167,9 @@ def test_every_glued_name_in_the_text_is_glued_by_the_same_chapter(path):
     patterns = glued_names(_code(path))
     missing = sorted({n for n in used if not any(re.fullmatch(p, n) for p in patterns)})
     assert not missing, f"{path.name}: glued in the text but by no code cell: {missing}"
-    number = path.name[:2].lstrip("0") or "0"
-    foreign = sorted({n for n in used if not n.startswith(f"ch{number}_")})
-    assert not foreign, f"{path.name}: glue names must start with ch{number}_: {foreign}"
+    number, letter = _chapter_number(path)
+    foreign = sorted({n for n in used if not n.startswith(f"ch{number}{letter}_")})
+    assert not foreign, f"{path.name}: glue names must start with ch{number}{letter}_: {foreign}"
 
 
 # ------------------------------------------------------------- glue, executed and rendered
@@ -222,7 +230,37 @@ def test_an_executed_chapter_shows_every_glued_value_on_its_page(tmp_path):
 
 @pytest.mark.parametrize("path", CHAPTERS, ids=lambda p: p.stem)
 def test_each_chapter_title_carries_its_number(path):
-    """The table of contents shows the chapters' own titles: "# N. Title" for NN_*.ipynb."""
+    """The table of contents shows the chapters' own titles: "# N. Title" for NN_*.ipynb,
+    "# NA. Title" for an advanced page NNa_*.ipynb."""
     title = _markdown(path)[0][1].splitlines()[0]
-    number = int(path.name[:2])
-    assert re.match(rf"# {number}\. \S", title), f"{path.name}: title '{title}' lacks '{number}. '"
+    number, letter = _chapter_number(path)
+    label = f"{number}{letter.upper()}"
+    assert re.match(rf"# {label}\. \S", title), f"{path.name}: title '{title}' lacks '{label}. '"
+
+
+# ------------------------------------------------------------------ the glue helper
+def test_glue_records_plain_python_values_that_myst_nb_can_format(monkeypatch):
+    import myst_nb
+    import numpy as np
+    from myst_nb.core.variables import format_plain_text
+
+    from nmsm.errors import DataError
+
+    recorded = []
+    monkeypatch.setattr(myst_nb, "glue", lambda name, value, display=True:
+                        recorded.append((name, value, display)))
+    book.glue("ch8_a", np.float64(1.25))
+    book.glue("ch8_b", np.array([3]))
+    book.glue("ch8_c", np.int64(7), display=True)
+    book.glue("ch8_d", "SO-Gen 3.1, SO-Cal 2.9")
+    book.glue("ch8_e", np.bool_(True))
+    assert recorded == [("ch8_a", 1.25, False), ("ch8_b", 3, False), ("ch8_c", 7, True),
+                        ("ch8_d", "SO-Gen 3.1, SO-Cal 2.9", False), ("ch8_e", True, False)]
+    assert [type(v) for _, v, _ in recorded] == [float, int, int, str, bool]
+    # what the page shows: the plain value formats, a NumPy scalar's repr would not
+    assert format_plain_text(repr(recorded[0][1]), ".1f") == "1.2"
+    with pytest.raises(ValueError):
+        format_plain_text(repr(np.float64(1.25)), ".1f")
+    with pytest.raises(DataError, match=r"glue 'ch8_f'.*shape \(2,\)"):
+        book.glue("ch8_f", np.array([1.0, 2.0]))
+    assert len(recorded) == 5
