@@ -10,6 +10,10 @@ problems) goes through these three names:
 - :func:`check` raises :class:`~nmsm.errors.SolverError` naming the problem when the
   status is not one the caller accepts.
 
+:func:`recorded_solves` collects the solutions of every :func:`solve` inside a block, so
+that the time of a library call that solves NLPs internally can be split into IPOPT's
+function evaluations (:attr:`Solution.evaluation_seconds`) and the rest.
+
 :class:`Monitor` is the IPOPT iteration callback behind progress bars and periodic
 checkpoints of long runs (hand-written: a CasADi ``Callback`` subclass is the only way
 to receive IPOPT's iterates).
@@ -17,6 +21,7 @@ to receive IPOPT's iterates).
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -28,6 +33,12 @@ DEFAULT_OPTIONS = {"ipopt.linear_solver": "mumps", "ipopt.print_level": 0,
                    "ipopt.sb": "yes", "print_time": False}
 # statuses whose iterate is a solution
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: CasADi's wall-time statistics of the NLP's functions (objective, constraints, their
+#: derivatives, the Hessian of the Lagrangian), recorded by every nlpsol run
+EVALUATION_STATS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad", "t_wall_nlp_grad_f",
+                    "t_wall_nlp_jac_g", "t_wall_nlp_hess_l")
+#: the lists :func:`recorded_solves` is filling
+_RECORDS: list = []
 
 
 def nlp_solver(name: str, nlp: dict, *, max_iterations: int | None = None,
@@ -66,6 +77,26 @@ class Solution:
     def converged(self) -> bool:
         return self.status in CONVERGED
 
+    @property
+    def evaluation_seconds(self) -> float:
+        """Wall time (s) of the run spent evaluating the NLP's functions and derivatives
+        (CasADi's ``t_wall_nlp_*`` statistics, :data:`EVALUATION_STATS`); the rest of
+        :attr:`seconds` is IPOPT's own work (linear solver, line search) and the iteration
+        callback."""
+        return float(sum(self.stats.get(key, 0.0) for key in EVALUATION_STATS))
+
+
+@contextmanager
+def recorded_solves():
+    """``with recorded_solves() as solves:`` every :func:`solve` inside the block appends
+    ``(solver name, Solution)`` to the list ``solves``, in the order they ran."""
+    record = []
+    _RECORDS.append(record)
+    try:
+        yield record
+    finally:
+        _RECORDS.remove(record)
+
 
 def solve(solver: ca.Function, **arguments) -> Solution:
     """Run ``solver(**arguments)`` (x0, lbx, ubx, lbg, ubg, p, lam_x0, lam_g0)."""
@@ -74,9 +105,12 @@ def solve(solver: ca.Function, **arguments) -> Solution:
     seconds = time.perf_counter() - start
     stats = solver.stats()
     vector = lambda v: np.asarray(v, float).ravel()  # noqa: E731
-    return Solution(vector(out["x"]), float(out["f"]), vector(out["g"]), vector(out["lam_x"]),
-                    vector(out["lam_g"]), str(stats["return_status"]),
-                    int(stats["iter_count"]), bool(stats["success"]), seconds, stats)
+    solution = Solution(vector(out["x"]), float(out["f"]), vector(out["g"]),
+                        vector(out["lam_x"]), vector(out["lam_g"]), str(stats["return_status"]),
+                        int(stats["iter_count"]), bool(stats["success"]), seconds, stats)
+    for record in _RECORDS:
+        record.append((solver.name(), solution))
+    return solution
 
 
 def check(solution: Solution, name: str, accept=CONVERGED, detail: str = "") -> Solution:

@@ -411,6 +411,7 @@ def personalize(trial: MTPTrial, params: MuscleParameters, emg_map: dict,
     calibrated scale factors multiply them); ``checkpoint``: a
     :class:`nmsm.runtime.Checkpoint` to resume from and to save the iterate to.
     """
+    t_start = _time.perf_counter()
     from scipy.optimize import least_squares
 
     from .runtime import checkpoint_interval, progress as progress_bar
@@ -555,11 +556,14 @@ def personalize(trial: MTPTrial, params: MuscleParameters, emg_map: dict,
                 logger.info("resuming from checkpoint %s", checkpoint.npz_path)
     bar = progress_bar(total=options.max_iterations, desc="MTP calibration",
                        disable=None if progress else True)
-    count = {"n": 0, "best": np.inf}
+    count = {"n": 0, "best": np.inf, "residual_seconds": 0.0, "jacobian_seconds": 0.0,
+             "jacobians": 0}
     every = checkpoint_interval(10)
 
     def residual(xv):
+        t_eval = _time.perf_counter()
         value = np.asarray(fun(xv)).ravel()
+        count["residual_seconds"] += _time.perf_counter() - t_eval
         count["n"] += 1
         bar.update(1)
         cost = float(value @ value)
@@ -578,8 +582,14 @@ def personalize(trial: MTPTrial, params: MuscleParameters, emg_map: dict,
             solver = "exact" if r.numel() <= 1000 else "lsmr"
         jacobian = "2-point"
         if options.jacobian == "exact":
-            jacobian = (lambda xv: np.asarray(jac(xv))) if solver == "exact" \
-                else (lambda xv: _sparse(jac(xv)))
+            as_matrix = np.asarray if solver == "exact" else _sparse
+
+            def jacobian(xv):
+                t_eval = _time.perf_counter()
+                value = as_matrix(jac(xv))
+                count["jacobian_seconds"] += _time.perf_counter() - t_eval
+                count["jacobians"] += 1
+                return value
         sol = least_squares(residual, start, jac=jacobian,
                             bounds=(0.0, 1.0), method="trf", max_nfev=options.max_iterations,
                             tr_solver=solver,
@@ -637,7 +647,13 @@ def personalize(trial: MTPTrial, params: MuscleParameters, emg_map: dict,
                 "start_cost": float(np.sum(np.asarray(fun(start)) ** 2))}
     if vaf is not None:
         settings["synergy_vaf"] = float(vaf)
-    return MTPResult(
+    # where the time went (s): building the CasADi residual and its exact Jacobian, the
+    # solver (of which evaluating the residual and the Jacobian), the results after it
+    settings["seconds"] = {"build": t0 - t_start, "solver": wall,
+                           "residual_evaluations": count["residual_seconds"],
+                           "jacobian_evaluations": count["jacobian_seconds"],
+                           "jacobians": count["jacobians"]}
+    result = MTPResult(
         muscles=list(muscles), coordinates=list(coordinates),
         emg_channels={n: emg_map.get(n, "synergy extrapolation") for n in muscles},
         time=trial.time.copy(), parameters=parameters, initial_parameters=initial,
@@ -653,6 +669,8 @@ def personalize(trial: MTPTrial, params: MuscleParameters, emg_map: dict,
         wall_time=wall, message=str(sol.message), settings=settings,
         cost_terms={n: float(c) for n, c in zip(term_names, np.asarray(breakdown(sol.x)).ravel())},
         length_initialization=jsonable(length_info), passive=passive_info)
+    settings["seconds"]["results"] = _time.perf_counter() - t0 - wall
+    return result
 
 
 def _sparse(matrix):

@@ -52,3 +52,43 @@ def test_options_override_the_defaults():
     solver = ipopt.nlp_solver("q", {"x": x, "f": (x - 3) ** 2},
                               options={"ipopt.max_iter": 0})
     assert ipopt.solve(solver, x0=0).status == "Maximum_Iterations_Exceeded"
+
+
+class _SlowSquare(ca.Callback):
+    """f(x) = (x - 3)^2, sleeping ``pause`` s per evaluation (derivatives by finite differences)."""
+
+    def __init__(self, pause):
+        ca.Callback.__init__(self)
+        self.pause = pause
+        self.construct("slow_square", {"enable_fd": True})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def eval(self, arg):
+        import time
+
+        time.sleep(self.pause)
+        return [(arg[0] - 3) ** 2]
+
+
+def test_evaluation_seconds_count_the_time_inside_the_problem_functions():
+    slow = _SlowSquare(0.005)
+    x = ca.MX.sym("x")
+    solver = ipopt.nlp_solver("slow", {"x": x, "f": slow(x)},
+                              options={"ipopt.hessian_approximation": "limited-memory"})
+    with ipopt.recorded_solves() as solves:
+        sol = ipopt.solve(solver, x0=[0.0])
+        with ipopt.recorded_solves() as inner:
+            again = ipopt.solve(solver, x0=[1.0])
+    ipopt.solve(solver, x0=[2.0])                        # outside both blocks: not recorded
+    assert sol.x[0] == pytest.approx(3.0, abs=1e-4)
+    assert [name for name, _ in solves] == ["slow", "slow"] and solves[1][1] is again
+    assert [s for _, s in inner] == [again]
+    # every objective evaluation sleeps 5 ms: at least that much is counted, and the
+    # function time is part of the run's wall time
+    assert sol.evaluation_seconds >= 0.005 * sol.stats["n_call_nlp_f"] > 0
+    assert sol.evaluation_seconds <= sol.seconds

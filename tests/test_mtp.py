@@ -351,3 +351,27 @@ def test_old_names_stay_importable():
     assert mtp.read_reference_results is reference_files.read_reference_results
     with pytest.raises(AttributeError):
         mtp.no_such_name  # noqa: B018
+
+
+def test_the_calibration_splits_its_time(sample):
+    """settings["seconds"]: build + solver + results is the call's wall time (within 10 %:
+    freeing the CasADi graphs on return is not counted); the residual and Jacobian
+    evaluations are inside the solver's time; at most one Jacobian per evaluation."""
+    import time
+
+    _, emg_map, trial, params = sample
+    measured = [m for m in MUSCLES if m != "iliacus_r"][:3]
+    tr = _subset_trial(trial, measured)
+    p = params.subset(measured)
+    moments = np.asarray(mtp.evaluate_model(tr, p, _truth(len(measured), 2), emg_map)["moments"])
+    synthetic = dataclasses.replace(tr, joint_moments=moments)
+    t0 = time.perf_counter()
+    options = dataclasses.replace(_tracking_only(), max_iterations=20)
+    result = mtp.personalize(synthetic, p, emg_map, options, progress=False)
+    total = time.perf_counter() - t0
+    s = result.settings["seconds"]
+    assert s["solver"] == result.wall_time
+    assert s["build"] > 0 and s["results"] > 0
+    assert s["build"] + s["solver"] + s["results"] == pytest.approx(total, rel=0.1)
+    assert 0 < s["residual_evaluations"] + s["jacobian_evaluations"] <= s["solver"]
+    assert 1 <= s["jacobians"] <= result.evaluations
