@@ -19,6 +19,9 @@ of the calibration loop, :func:`calibration_loop_seconds`) and written to
 duration on this machine from ``book/chapter_times.json`` (chapter times measured once,
 with the calibration loop's time on that machine) scaled by this machine's loop time.
 
+Chapters quote the numbers of their runs in the text through :func:`glue` (myst-nb's glue
+with plain Python values), so the rendered prose shows what the executed cells computed.
+
 The chapters are independent (each computes or loads what it needs and writes only into
 its own temporary folders), so the order and the number of parallel kernels change the
 wall time, not the results. Kernels run with one BLAS thread each
