@@ -243,7 +243,7 @@ LAYERS = (
      "gcp_foot", "gcp_calibration", "ncp", "ncp_data", "static_optimization",
      "metabolics_phase", "ocp"),
     ("samples",),
-    ("contralateral", "trunk_muscles"),
+    ("contralateral", "trunk_muscles", "trunk_synergies"),
     ("sarcoma", "metabolic_comparison", "viewer", "viewer_scene", "viewer_meshes", "cli",
      "ocp.settings", "book", "challenge", "exercise_checks", "exercise_solutions", "exercises",
      "lab", "workshop", "workflow", "convert", "doctor"),
