@@ -1,14 +1,15 @@
 """Benchmark of the pelvic sarcoma study (chapter 9): the cost of each post-surgery design
 relative to the pre-surgery synergy-driven tracking of the same kind, measured in the same
 run, with free (tracked) ground reactions and with modeled foot contact (the GCP spring
-grids of both feet, quick stages).
+grids of both feet, quick stages); and the lower-back synergy estimate (right-leg MTP, left
+leg, six synergies per side) relative to the free-reaction tracking.
 
 Run: ``python bench/sarcoma.py`` (about 5 minutes on 2 cores).
 """
 import tempfile
 import time
 
-from nmsm import ocp, sarcoma
+from nmsm import ocp, sarcoma, trunk_synergies
 from nmsm.model import Model
 
 DESIGN = dict(synergy_activation_error=0.05, control_error=5.0, coordinate_error_deg=3.0)
@@ -52,6 +53,13 @@ def main():
     t_free = study("free ground reactions", model, data, control, body_mass)
     print(f"surrogate + whole-leg MTP + NMF: {t_setup:.1f} s ({t_setup / t_free:.1f} x "
           "free-reaction tracking)")
+    t0 = time.perf_counter()
+    trunk, _, _ = trunk_synergies.sample_trunk_synergies()
+    t_trunk = time.perf_counter() - t0
+    print(f"whole-leg MTP + left leg + lower-back synergies ({trunk.n_synergies} per side, "
+          f"{trunk.info['restarts']} starts): {t_trunk:.1f} s ({t_trunk / t_free:.1f} x "
+          f"free-reaction tracking), of which the synergy starts {trunk.seconds:.1f} s; "
+          f"largest moment RMSE {max(trunk.rmse.values()):.2f} N m")
     t0 = time.perf_counter()
     contact = ocp.ContactModel(model, ocp.sample_foot_contact(quick=True))
     t_gcp = time.perf_counter() - t0

@@ -8,8 +8,9 @@ are driven by ``k`` synergies (the reference found six per side),
           \\sum_i w_{ip} = 1,\\; s_p(t) \\ge 0,
 
 with :math:`s_p` cubic B-splines of non-negative nodes. The weights and nodes of both
-sides are chosen by IPOPT (:func:`nmsm.ncp.optimize_synergies`, random seeded restarts,
-the best converged start kept) to
+sides are chosen by IPOPT (the cost of :func:`nmsm.ncp.optimize_synergies`, built from
+matrix products since the tendon forces are affine in activation; random seeded
+restarts, the best converged start kept) to
 
 * track the lumbar and both legs' inverse-dynamics moments, the model moments
   :math:`M_j = \\sum_i r_{ij} F_i(a_i)` from rigid-tendon Hill muscles
@@ -37,7 +38,7 @@ import pandas as pd
 
 from .errors import DataError, SettingsError
 from .muscle import MuscleParameters
-from .ncp import CostTerms, NCPResult, optimize_synergies
+from .ncp import CostTerms, NCPResult
 from .ncp_data import NCPData, default_groups
 from .synergies import variance_accounted_for
 from .trunk_muscles import LOWER_BACK_MUSCLES, LUMBAR_COORDINATES
@@ -131,34 +132,236 @@ class TrunkSynergyResult:
                    meta.get("info", {}))
 
 
+#: IPOPT statuses whose iterate counts as a solution.
+CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def _sides(data: NCPData, groups: dict | None) -> dict:
+    groups = {str(g): list(m) for g, m in dict(groups or default_groups(data.muscles)).items()}
+    if "Trunk" in groups:
+        raise SettingsError("trunk synergies: muscle(s) without a side suffix (_r/_l): "
+                            + ", ".join(groups["Trunk"]))
+    listed = [m for ms in groups.values() for m in ms]
+    unknown = [m for m in listed if m not in data.muscles]
+    missing = [m for m in data.muscles if m not in listed]
+    if unknown or missing or len(listed) != len(set(listed)):
+        raise SettingsError("trunk synergies: every muscle must belong to exactly one side; "
+                            f"unknown: {', '.join(unknown) or '-'}, without a side: "
+                            f"{', '.join(missing) or '-'}")
+    return groups
+
+
+def _start(data, groups, k, basis, rng, from_nmf, nmf_restarts, seed):
+    """Weights (k, m) and nodes (n_nodes, k) per side: from the NMF of the side's tracked
+    activations (the untracked muscles at a small weight), or random."""
+    from .ncp import fit_nodes
+    from .synergies import nmf
+
+    tracked = set(data.tracked_muscles)
+    mean = float(np.mean(data.activations.to_numpy())) if tracked else 0.05
+    out = {}
+    for g, muscles in groups.items():
+        m = len(muscles)
+        cols = [j for j, name in enumerate(muscles) if name in tracked]
+        if from_nmf and len(cols) >= k:
+            fit = nmf(data.activations[[muscles[j] for j in cols]].to_numpy(), k,
+                      restarts=nmf_restarts, seed=seed)
+            W = np.full((k, m), 0.02 / m)
+            W[:, cols] = fit.weights
+            S = fit.synergy_activations * W.sum(axis=1)[None, :]
+            W = W / W.sum(axis=1, keepdims=True)
+            nodes = fit_nodes(basis, S)
+        else:
+            W = rng.uniform(0.05, 1.0, (k, m))
+            W /= W.sum(axis=1, keepdims=True)
+            nodes = rng.uniform(0.0, 2.0 * mean * m / k, (basis.shape[1], k))
+        out[g] = (W, np.maximum(nodes, 1e-6))
+    return out
+
+
 def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGIES,
                              costs: CostTerms | dict | None = None, restarts: int = 3,
                              seed: int = 0, n_nodes: int = 21, groups: dict | None = None,
                              max_iterations: int = 1000, tolerance: float = 1e-8,
-                             pennation: str = "constant_angle") -> TrunkSynergyResult:
+                             pennation: str = "constant_angle",
+                             nmf_restarts: int = 10) -> TrunkSynergyResult:
     """Synergy weights and activations per side (module docstring) on ``data``: the muscles
     with activations in ``data.activations`` are tracked, the others (the lower back)
     minimized. ``groups`` (default: by name suffix, ``_r`` / ``_l``) are the sides;
-    ``costs`` a :class:`nmsm.ncp.CostTerms` or its keyword arguments; ``restarts`` starts
-    (the first from the NMF of the tracked activations, the others random, seeded by
-    ``seed``). SettingsError when a muscle belongs to no side."""
-    groups = dict(groups or default_groups(data.muscles))
-    if "Trunk" in groups:
-        raise SettingsError("trunk synergies: muscle(s) without a side suffix (_r/_l): "
-                            + ", ".join(groups["Trunk"]))
+    ``costs`` a :class:`nmsm.ncp.CostTerms` (or its keyword arguments): the terms and
+    allowable errors of :func:`nmsm.ncp.optimize_synergies`, each a mean over frames;
+    ``restarts`` starts (the first from the NMF of the tracked activations, the others
+    random, seeded by ``seed``), the best converged one kept. Synergy activations are
+    cubic B-splines of ``n_nodes`` non-negative nodes. Lengths and velocities are data,
+    so each tendon force is affine in activation, ``F = A(t) a + P(t)``, and the problem
+    is built from matrix products (CasADi MX). SettingsError when a muscle belongs to no
+    side or a side has fewer muscles than synergies; SolverError when no start converges."""
+    import casadi as ca
+
+    from . import ipopt
+    from .errors import SolverError
+    from .muscle import muscle_tendon_force
+    from .ncp import bspline_basis
+
+    groups = _sides(data, groups)
     if isinstance(costs, dict):
         costs = CostTerms(**costs)
+    costs = costs or CostTerms()
+    if costs.moment_rmse_limit is not None:
+        raise SettingsError("trunk synergies: moment_rmse_limit is not a term of this "
+                            "problem (use moment_allowable_error)")
+    k = int(n_synergies)
+    for g, ms in groups.items():
+        if len(ms) < k:
+            raise SettingsError(f"side {g} has {len(ms)} muscles, fewer than the {k} synergies")
+    if restarts < 1:
+        raise SettingsError(f"restarts must be >= 1, got {restarts}")
+    n, c = len(data.time), len(data.coordinates)
+    basis = bspline_basis(n, n_nodes)
+    allowable = np.broadcast_to(np.atleast_1d(np.asarray(costs.moment_allowable_error, float)),
+                                (c,))
+    zeros = np.zeros((n, len(data.muscles)))
+    passive = muscle_tendon_force(zeros, data.muscle_tendon_lengths,
+                                  data.muscle_tendon_velocities, data.parameters, pennation)
+    active = muscle_tendon_force(zeros + 1, data.muscle_tendon_lengths,
+                                 data.muscle_tendon_velocities, data.parameters,
+                                 pennation) - passive
+    tracked = set(data.tracked_muscles)
+    n_tracked, n_untracked = len(data.tracked_muscles), len(data.untracked_muscles)
+
+    symbols, parts, moment, tracking, effort = [], {}, 0, 0, 0
+    for g, muscles in groups.items():
+        cols = [data.muscles.index(m) for m in muscles]
+        W, B = ca.MX.sym(f"W_{g}", k, len(muscles)), ca.MX.sym(f"B_{g}", n_nodes, k)
+        symbols += [ca.vec(W), ca.vec(B)]
+        A = ca.mtimes(ca.mtimes(ca.DM(basis), B), W)                       # (n, m_g)
+        force = ca.DM(active[:, cols]) * A + ca.DM(passive[:, cols])
+        side_moment = ca.horzcat(*[ca.sum2(force * ca.DM(data.moment_arms[:, cols, j]))
+                                   for j in range(c)])
+        moment = moment + side_moment
+        with_data = [j for j, m in enumerate(muscles) if m in tracked]
+        without = [j for j, m in enumerate(muscles) if m not in tracked]
+        if with_data:
+            target = data.activations[[muscles[j] for j in with_data]].to_numpy(float)
+            tracking = tracking + ca.sumsqr(A[:, with_data] - ca.DM(target))
+        if without:
+            effort = effort + ca.sumsqr(A[:, without])
+        parts[g] = (W, cols)
+    terms = {}
+    if costs.moment_tracking:
+        terms["moment_tracking"] = ca.sumsqr(
+            (moment - ca.DM(data.inverse_dynamics_moments)) / ca.repmat(ca.DM(allowable).T,
+                                                                        n, 1)) / (n * c)
+    if costs.activation_tracking and n_tracked:
+        terms["activation_tracking"] = tracking / (
+            n * n_tracked * costs.activation_allowable_error ** 2)
+    if costs.activation_minimization and n_untracked:
+        terms["activation_minimization"] = effort / (
+            n * n_untracked * costs.minimization_allowable_value ** 2)
+    x = ca.vertcat(*symbols)
+    total = sum(terms.values())
+    g_expr = ca.vertcat(*[ca.sum2(W) - 1 for W, _ in parts.values()])
+    solver = ipopt.nlp_solver("trunk_synergies", {"x": x, "f": total, "g": g_expr},
+                              max_iterations=max_iterations, tolerance=tolerance)
+    evaluate = ca.Function("trunk_terms", [x], [moment, *terms.values()])
+    lbx, ubx = np.zeros(x.numel()), np.full(x.numel(), np.inf)
+    offset = 0
+    for g, muscles in groups.items():
+        ubx[offset:offset + k * len(muscles)] = 1.0
+        offset += k * len(muscles) + n_nodes * k
+
+    def pack(start):
+        return np.concatenate([np.r_[W.ravel(order="F"), B.ravel(order="F")]
+                               for W, B in (start[g] for g in groups)])
+
+    def unpack(vector):
+        out, offset = {}, 0
+        for g, muscles in groups.items():
+            size = k * len(muscles)
+            W = vector[offset:offset + size].reshape((k, len(muscles)), order="F")
+            B = vector[offset + size:offset + size + n_nodes * k].reshape((n_nodes, k),
+                                                                          order="F")
+            out[g] = (W, B)
+            offset += size + n_nodes * k
+        return out
+
+    rng = np.random.default_rng(seed)
+    starts = [pack(_start(data, groups, k, basis, rng, r == 0, nmf_restarts, seed))
+              for r in range(restarts)]
     t0 = _time.perf_counter()
-    synergies = optimize_synergies(data, n_synergies=n_synergies, n_nodes=n_nodes,
-                                   costs=costs or CostTerms(), groups=groups,
-                                   restarts=restarts, seed=seed,
-                                   max_iterations=max_iterations, tolerance=tolerance,
-                                   pennation=pennation)
+    best, history = None, []
+    for r, x0 in enumerate(starts):
+        sol = ipopt.solve(solver, x0=x0, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        history.append({"start": r, "status": sol.status, "cost": sol.objective,
+                        "iterations": sol.iterations, "seconds": sol.seconds})
+        if sol.status in CONVERGED and (best is None or sol.objective < best.objective):
+            best = sol
     seconds = _time.perf_counter() - t0
-    model = synergies.model_moments.to_numpy(float)
-    measured = data.inverse_dynamics_moments
-    rmse = {c: float(np.sqrt(np.mean((model[:, j] - measured[:, j]) ** 2)))
+    if best is None:
+        raise SolverError("trunk synergies: IPOPT did not converge from any start ("
+                          + "; ".join(f"start {h['start']}: {h['status']}" for h in history)
+                          + ")")
+    xbest = np.maximum(best.x, 0.0)
+    values = [np.asarray(v, float) for v in evaluate(xbest)]
+    model = values[0]
+    term_values = {name: float(v.ravel()[0]) for name, v in zip(terms, values[1:])}
+    synergies = _ncp_result(data, groups, unpack(xbest), basis, model, term_values,
+                            history, seconds, costs, pennation)
+    return _fit(data, groups, synergies, model, seconds,
+                dict(n_synergies=k, restarts=int(restarts), seed=int(seed),
+                     converged_starts=sum(h["status"] in CONVERGED for h in history),
+                     cost=float(best.objective), cost_terms=term_values,
+                     groups=groups), active, passive)
+
+
+def _ncp_result(data, groups, solution, basis, model, terms, history, seconds, costs,
+                pennation) -> NCPResult:
+    """The solution as an :class:`nmsm.ncp.NCPResult` (synergies ordered by time of peak)."""
+    index = pd.Index(data.time, name="time")
+    activations = pd.DataFrame(0.0, index=index, columns=data.muscles)
+    labels, rows, columns, nodes = [], [], {}, {}
+    for g, muscles in groups.items():
+        W, B = solution[g]
+        S = basis @ B
+        order = np.argsort(np.argmax(S, axis=0), kind="stable")
+        W, B, S = W[order], B[:, order], S[:, order]
+        nodes[g] = B
+        activations[muscles] = S @ W
+        for p in range(W.shape[0]):
+            labels.append(f"{g}_{p + 1}")
+            row = pd.Series(0.0, index=data.muscles)
+            row[muscles] = W[p]
+            rows.append(row)
+            columns[labels[-1]] = S[:, p]
+    names = [f"{c}_moment" for c in data.coordinates]
+    tracked = data.activations.copy()
+    tracked.index = index
+    rmse = {c: float(np.sqrt(np.mean((model[:, j] - data.inverse_dynamics_moments[:, j]) ** 2)))
             for j, c in enumerate(data.coordinates)}
+    metrics = {
+        "n_synergies": len(rows) // len(groups), "n_nodes": basis.shape[1],
+        "vaf": (variance_accounted_for(tracked.to_numpy(), activations[tracked.columns]
+                                       .to_numpy()) if len(tracked.columns) else None),
+        "moment_rmse": rmse,
+        "activation_rmse": {m: float(np.sqrt(np.mean((activations[m] - tracked[m]) ** 2)))
+                            for m in tracked.columns},
+        "cost": float(sum(terms.values())), "cost_terms": terms, "starts": history,
+        "seconds": seconds, "tracked_muscles": list(tracked.columns),
+        "untracked_muscles": data.untracked_muscles, "pennation": pennation,
+        "symmetric": False, "costs": dict(costs.__dict__), "source": data.source,
+        "spline": "bspline"}
+    return NCPResult(pd.DataFrame(rows, index=pd.Index(labels, name="synergy")),
+                     pd.DataFrame(columns, index=index), activations,
+                     pd.DataFrame(model, index=index, columns=names),
+                     pd.DataFrame(data.inverse_dynamics_moments, index=index, columns=names),
+                     tracked, groups, nodes, metrics)
+
+
+def _fit(data, groups, synergies, model, seconds, info, active, passive):
+    """Per-joint RMSE and R², per-side VAF of the tracked activations, lower-back summary,
+    and the RMSE of the starting activations (tracked as they are, the rest 0)."""
+    measured = data.inverse_dynamics_moments
+    rmse = dict(synergies.metrics["moment_rmse"])
     r_squared = {c: _r_squared(model[:, j], measured[:, j])
                  for j, c in enumerate(data.coordinates)}
     tracked = set(data.tracked_muscles)
@@ -170,24 +373,15 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
                                                synergies.activations[legs].to_numpy(float))
     lower_back = {m: [float(synergies.activations[m].mean()),
                       float(synergies.activations[m].max())] for m in data.untracked_muscles}
-    # the fit the step starts from: tracked activations as they are, the rest at 0
-    from .ncp import model_moments
-
-    start = np.zeros((len(data.time), len(data.muscles)))
+    start = np.zeros_like(active)
     for j, m in enumerate(data.muscles):
         if m in tracked:
             start[:, j] = data.activations[m].to_numpy(float)
-    before = model_moments(start, data, pennation)
+    before = np.einsum("nm,nmc->nc", active * start + passive, data.moment_arms)
     initial_rmse = {c: float(np.sqrt(np.mean((before[:, j] - measured[:, j]) ** 2)))
                     for j, c in enumerate(data.coordinates)}
-    starts = synergies.metrics["starts"]
-    return TrunkSynergyResult(
-        synergies, rmse, r_squared, vaf, lower_back, initial_rmse, seconds,
-        dict(n_synergies=int(n_synergies), restarts=int(restarts), seed=int(seed),
-             converged_starts=sum(s["status"] in ("Solve_Succeeded",
-                                                  "Solved_To_Acceptable_Level")
-                                  for s in starts),
-             groups={g: list(m) for g, m in groups.items()}))
+    return TrunkSynergyResult(synergies, rmse, r_squared, vaf, lower_back, initial_rmse,
+                              seconds, info)
 
 
 # ------------------------------------------------------------------ the sample subject
