@@ -100,6 +100,23 @@ def test_known_synergies_are_recovered_and_fewer_fit_worse(tmp_path):
         ts.TrunkSynergyResult.load(tmp_path)
 
 
+def test_the_problem_is_ncps_synergy_optimization():
+    """The matrix-product problem and NCP's (:func:`nmsm.ncp.optimize_synergies`, a scalar
+    graph of the same cost) from the same NMF start reach the same optimum."""
+    from nmsm.ncp import optimize_synergies
+
+    data, _, _ = _synthetic(k=2, seed=4)
+    est = ts.estimate_trunk_synergies(data, 2, RECOVERY, restarts=1, seed=2)
+    ncp = optimize_synergies(data, 2, costs=CostTerms(**RECOVERY), restarts=1, seed=2)
+    assert est.info["cost"] == pytest.approx(ncp.metrics["cost"], rel=1e-6)
+    for term, value in ncp.metrics["cost_terms"].items():
+        assert est.info["cost_terms"][term] == pytest.approx(value, rel=1e-5), term
+    np.testing.assert_allclose(est.activations.to_numpy(), ncp.activations.to_numpy(),
+                               atol=1e-5)
+    np.testing.assert_allclose(est.synergies.model_moments.to_numpy(),
+                               ncp.model_moments.to_numpy(), atol=1e-4)
+
+
 def test_redundant_muscles_share_the_moment_with_least_effort():
     """Two lower-back muscles at optimal length, one with twice the moment arm: minimizing
     the mean squared activation beside the moment error gives, frame by frame,
