@@ -216,6 +216,38 @@ def whole_leg_setup(model_path, data_dir, surrogate, kinematics=None, trial_name
                  groups)
 
 
+def sample_whole_leg(n_samples=500, max_degree=5, max_iterations=150,
+                     residual_excitations=False):
+    """The sample subject's whole right leg calibrated: a surrogate of its 43 muscles over
+    :data:`WHOLE_LEG_COORDINATES` fitted on ``n_samples`` OpenSim poses (polynomial degree
+    up to ``max_degree``), :func:`whole_leg_setup` on gait_1 and its EMG-driven
+    calibration (:func:`nmsm.mtp.personalize`). Returns (surrogate, setup, MTP result);
+    kept in :mod:`nmsm.cache` (chapters 8 and 8A compute it once)."""
+    root = uf_subject_3()
+    return cached("sample_whole_leg",
+                  {"n_samples": int(n_samples), "max_degree": int(max_degree),
+                   "max_iterations": int(max_iterations),
+                   "residual_excitations": bool(residual_excitations)},
+                  lambda: _sample_whole_leg(root, n_samples, max_degree, max_iterations,
+                                            residual_excitations), files=[root])
+
+
+def _sample_whole_leg(root, n_samples, max_degree, max_iterations, residual_excitations):
+    from .surrogate import fit_surrogate
+
+    model = root / "models" / "UF_Subject_3_Scaled.osim"
+    kinematics = read_storage(root / "preprocessed" / "IKData" / "gait_1.sto",
+                              model=str(model), to_radians=True)
+    muscles = mtp.read_osim_groups(model)["right_leg"]
+    surrogate = fit_surrogate(model, muscles, list(WHOLE_LEG_COORDINATES), kinematics,
+                              n_samples=n_samples, max_degree=max_degree, show_progress=False)
+    setup = whole_leg_setup(model, root / "preprocessed", surrogate, kinematics,
+                            max_iterations=max_iterations,
+                            residual_excitations=residual_excitations)
+    return surrogate, setup, mtp.personalize(setup.trial, setup.params, setup.emg_map,
+                                             setup.options, progress=False)
+
+
 # ================================================================== treatment optimization
 
 def load_sample_gait_data():
