@@ -273,6 +273,10 @@ def generated_config(build: Path, config_file: Path) -> Path:
                 "ignoreClass": "tex2jax_ignore|mathjax_ignore",
             },
             "messageStyle": "none",
+            # the package ships the STIX-Web fonts only: with MathJax's default (TeX
+            # fonts) a prime (f', f'') fails with "[Math Processing Error]" in Chromium
+            "HTML-CSS": {"availableFonts": ["STIX"], "preferredFont": "STIX",
+                         "webFont": "STIX-Web", "imageFont": None},
         }
     path = build / "_config_generated.yml"
     path.write_text(yaml.safe_dump(config, sort_keys=False))

@@ -246,7 +246,7 @@ LAYERS = (
     ("contralateral", "trunk_muscles"),
     ("sarcoma", "metabolic_comparison", "viewer", "viewer_scene", "viewer_meshes", "cli",
      "ocp.settings", "book", "challenge", "exercise_checks", "exercise_solutions", "exercises",
-     "lab", "workshop", "workflow", "convert", "doctor"),
+     "lab", "workshop", "workflow", "convert", "doctor", "book_check"),
 )
 
 
