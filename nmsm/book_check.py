@@ -260,31 +260,47 @@ CHECK_JS = r"""
       '#search-results, #' + CFG.verdict).forEach(function (e) { e.remove(); });
     return c.textContent;
   }
-  function scenes() {   // [[name, state]] of every embedded scene: drawn, blank, pending
-    var out = [];
-    document.querySelectorAll('iframe').forEach(function (f, k) {
-      var name = 'scene ' + (k + 1), doc = null;
-      try { doc = f.contentDocument; } catch (e) { doc = null; }
-      if (!doc) { out.push([name, 'not readable']); return; }
-      var best = 'no canvas';
-      doc.querySelectorAll('canvas').forEach(function (c) {
-        if (best === 'drawn' || !c.width || !c.height) return;
-        var w = Math.min(160, c.width), h = Math.max(1, Math.round(c.height * w / c.width));
-        var s = document.createElement('canvas'); s.width = w; s.height = h;
-        var ctx = s.getContext('2d');
-        try { ctx.drawImage(c, 0, 0, w, h); } catch (e) { best = 'unreadable'; return; }
-        var d = ctx.getImageData(0, 0, w, h).data, n = 0;
-        for (var i = 0; i < d.length; i += 4) {
-          if (Math.abs(d[i] - d[0]) + Math.abs(d[i+1] - d[1]) + Math.abs(d[i+2] - d[2]) +
-              Math.abs(d[i+3] - d[3]) > 48) n++;
-        }
-        best = n > 0.01 * w * h ? 'drawn' : 'blank (' + c.width + 'x' + c.height + ' px, ' +
-          n + ' of ' + (w * h) + ' sampled pixels differ from the corner, ' +
-          (f.contentWindow.__nmsmWebGL || 0) + ' WebGL context(s))';
-      });
-      out.push([name, best]);
+  function sceneState(f) {   // 'drawn', 'blank (...)', 'no canvas', 'not readable'
+    var doc = null;
+    try { doc = f.contentDocument; } catch (e) { doc = null; }
+    if (!doc) return 'not readable';
+    var best = 'no canvas';
+    doc.querySelectorAll('canvas').forEach(function (c) {
+      if (best === 'drawn' || !c.width || !c.height) return;
+      var w = Math.min(160, c.width), h = Math.max(1, Math.round(c.height * w / c.width));
+      var s = document.createElement('canvas'); s.width = w; s.height = h;
+      var ctx = s.getContext('2d');
+      try { ctx.drawImage(c, 0, 0, w, h); } catch (e) { best = 'unreadable'; return; }
+      var d = ctx.getImageData(0, 0, w, h).data, n = 0;
+      for (var i = 0; i < d.length; i += 4) {
+        if (Math.abs(d[i] - d[0]) + Math.abs(d[i+1] - d[1]) + Math.abs(d[i+2] - d[2]) +
+            Math.abs(d[i+3] - d[3]) > 48) n++;
+      }
+      best = n > 0.01 * w * h ? 'drawn' : 'blank (' + c.width + 'x' + c.height + ' px, ' +
+        n + ' of ' + (w * h) + ' sampled pixels differ from the corner, ' +
+        (f.contentWindow.__nmsmWebGL || 0) + ' WebGL context(s))';
     });
-    return out;
+    return best;
+  }
+  // the scenes (their srcdoc held back by instrument()) are drawn one at a time, after the
+  // rest of the page is typeset: a scene draws continuously on the page's own thread
+  var sceneResults = [], sceneStart = 0;
+  function nextScene() {   // true once every scene has been drawn (or given up)
+    var f = document.querySelector('iframe[data-nmsm-srcdoc]');
+    if (!f) return true;
+    if (!f.hasAttribute('srcdoc')) {
+      f.style.cssText = 'position:fixed;top:0;left:0;width:320px;height:240px;' +
+                        'z-index:10000;border:none';
+      f.setAttribute('srcdoc', f.getAttribute('data-nmsm-srcdoc'));
+      sceneStart = Date.now();
+      return false;
+    }
+    var state = sceneState(f);
+    if (state === 'drawn' || Date.now() - sceneStart > CFG.deadline) {
+      sceneResults.push(['scene ' + (sceneResults.length + 1), state]);
+      f.remove();   // stop drawing
+    }
+    return false;
   }
   function mathState() {
     if (!document.querySelector('.math.notranslate')) return 'none';
@@ -353,33 +369,29 @@ CHECK_JS = r"""
       var at = raw.indexOf(found[0]);
       p.push('raw TeX in the text: "' + raw.slice(Math.max(0, at - 20), at + 30).replace(/\s+/g, ' ') + '"');
     }
-    scenes().forEach(function (s) { if (s[1] !== 'drawn') p.push(s[0] + ': ' + s[1]); });
+    sceneResults.forEach(function (s) { if (s[1] !== 'drawn') p.push(s[0] + ': ' + s[1]); });
     toggles(p);
     var q = searchState();
     if (q !== null && q === 0) p.push("search for '" + CFG.query + "' listed no results");
-    var out = {problems: p, scenes: scenes().length, images: r.querySelectorAll('img').length,
+    var out = {problems: p, scenes: sceneResults.length, images: r.querySelectorAll('img').length,
                toggles: r.querySelectorAll('details').length, results: q,
                equations: r.querySelectorAll('.math.notranslate').length, ms: Date.now() - t0, late: late};
     var pre = document.createElement('pre'); pre.id = CFG.verdict;
     pre.textContent = JSON.stringify(out);
     document.body.appendChild(pre);
-    document.querySelectorAll('iframe').forEach(function (f) { f.remove(); });  // stop drawing
   }
-  function showScenes() {   // a scene off screen is not drawn: all in view, side by side
-    var fs = document.querySelectorAll('iframe'), w = 240;
-    fs.forEach(function (f, k) {
-      f.style.cssText = 'position:fixed;top:0;left:' + (k * w) + 'px;width:' + w +
-        'px;height:180px;z-index:' + (10000 + k) + ';border:none';
-    });
-  }
+  var typesetEnd = null;
   function poll() {
-    var late = Date.now() - t0 > CFG.deadline;
-    var ready = mathState() !== 'pending' &&
-      scenes().every(function (s) { return s[1] === 'drawn'; }) &&
-      (searchState() === null || searchState() > 0) && document.readyState === 'complete';
-    if (ready || late) verdict(late && !ready); else setTimeout(poll, 250);
+    var now = Date.now();
+    if (typesetEnd === null) {
+      var ready = mathState() !== 'pending' && document.readyState === 'complete' &&
+                  (searchState() === null || searchState() > 0);
+      if (ready || now - t0 > CFG.deadline) typesetEnd = now;
+    }
+    if (typesetEnd !== null && nextScene()) { verdict(now - t0 > CFG.deadline); return; }
+    setTimeout(poll, 250);
   }
-  function start() { showScenes(); setTimeout(poll, 250); }
+  function start() { setTimeout(poll, 250); }
   if (document.readyState === 'complete') start(); else window.addEventListener('load', start);
 })();
 """
@@ -398,7 +410,7 @@ def instrument(page_html: str, query: str | None = None,
         doc = m.group(1)
         head = re.search(r"&lt;head[^&]*&gt;", doc)
         at = head.end() if head else 0
-        return f'srcdoc="{doc[:at]}{keep}{doc[at:]}"'
+        return f'data-nmsm-srcdoc="{doc[:at]}{keep}{doc[at:]}"'
 
     page_html = _SRCDOC.sub(scene, page_html)
     config = json.dumps({"verdict": VERDICT_ID, "query": query, "deadline": deadline_ms,
@@ -528,6 +540,8 @@ def link_check(html_dir) -> list[Failure]:
         return parsed[path].ids
 
     for path in pages:
+        if path.relative_to(html_dir).parts[0] in ("_static", "_sources"):
+            continue                 # the theme's templates and the sources: not pages
         rel = str(path.relative_to(html_dir))
         ids_of(path)
         for tag, key, value in parsed[path].refs:

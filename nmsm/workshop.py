@@ -10,8 +10,10 @@ sessions, lunch after the first session that ends past :data:`LUNCH_AFTER`.
 """
 from __future__ import annotations
 
+import html
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -225,3 +227,26 @@ def session_rule() -> str:
 def glossary() -> pd.DataFrame:
     """The symbols of the book: symbol, meaning, unit, chapters."""
     return pd.DataFrame(GLOSSARY, columns=["symbol", "meaning", "unit", "chapters"])
+
+
+_DOLLAR_MATH = re.compile(r"\$([^$]+)\$")
+
+
+def glossary_html() -> str:
+    """:func:`glossary` as an HTML table whose formulas are marked for MathJax (a ``math``
+    span each, as Sphinx marks the formulas of the text): a table in a cell's output is not
+    parsed as Markdown, so ``$...$`` there would stay raw text."""
+    def cell(text: str) -> str:
+        out, at = [], 0
+        for m in _DOLLAR_MATH.finditer(text):
+            out.append(html.escape(text[at:m.start()]))
+            out.append(f'<span class="math notranslate nohighlight">\\({html.escape(m.group(1))}'
+                       f'\\)</span>')
+            at = m.end()
+        return "".join(out) + html.escape(text[at:])
+
+    table = glossary()
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in table.columns)
+    rows = "".join("<tr>" + "".join(f"<td>{cell(str(v))}</td>" for v in row) + "</tr>"
+                   for row in table.itertuples(index=False))
+    return f'<table class="table"><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>'

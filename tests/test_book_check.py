@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from nmsm import book, book_check
+from nmsm import book, book_check, workshop
 from nmsm.errors import NmsmError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -71,6 +71,8 @@ def checked(tmp_path_factory):
         "blank_canvas.html": _page(_scene(BLANK_SCENE)),
         "stuck_toggle.html": _page(SOLUTION.replace("<summary>", "<summary onclick="
                                                     "\"event.preventDefault()\">")),
+        "glossary.html": _page(workshop.glossary_html(), mathjax),
+        "two_scenes.html": _page(_scene(GOOD_SCENE) + math + _scene(BLANK_SCENE), mathjax),
         "math_unloaded.html": _page('<p><span class="math notranslate nohighlight">\\(x\\)'
                                     '</span></p>', '<script src="no_mathjax.js"></script>'),
     }
@@ -87,6 +89,14 @@ def checked(tmp_path_factory):
 def test_a_good_page_passes_every_check(checked):
     # typeset equations (primes too), a loaded figure, a drawn scene, a toggle that works
     assert checked["good.html"] == []
+    # the workshop's glossary: every symbol typeset, no raw TeX
+    assert checked["glossary.html"] == []
+
+
+def test_scenes_are_drawn_one_at_a_time_and_each_is_named(checked):
+    assert checked["two_scenes.html"] == [
+        "scene 2: blank (200x100 px, 0 of 12800 sampled pixels differ from the corner, "
+        "0 WebGL context(s))"]
 
 
 @pytest.mark.parametrize("page, expected", [
@@ -123,6 +133,7 @@ def test_link_check_finds_missing_files_and_anchors(tmp_path):
         "notebooks/a.html": _page('<h2 id="fit">Fit</h2><a href="../index.html#nowhere">back</a>'
                                   '<a href="b.html">gone</a><link href="../_static/%73.js">'),
         "_images/f.png": "png", "_static/s.js": "",
+        "_static/template.html": '<link href="{{ pathto(x) }}">',   # a theme template
     })
     found = sorted(str(f) for f in book_check.link_check(tmp_path))
     assert found == ['notebooks/a.html: <a href="../index.html#nowhere">: no anchor #nowhere '
