@@ -89,7 +89,8 @@ def schedule(durations: dict, jobs: int) -> tuple[list, float]:
 
 
 def reference_times(root: Path = REPO) -> dict | None:
-    """``book/chapter_times.json``: measured chapter times and the loop time they go with."""
+    """``book/chapter_times.json``: measured chapter times, the loop time and the number of
+    kernels (cores) they go with."""
     path = root / "book" / "chapter_times.json"
     if not path.is_file():
         return None
@@ -97,7 +98,8 @@ def reference_times(root: Path = REPO) -> dict | None:
         data = json.loads(path.read_text())
         return dict(loop_seconds=float(data["loop_seconds"]),
                     chapters={str(k): float(v) for k, v in data["chapters"].items()},
-                    render_seconds=float(data.get("render_seconds", 0.0)))
+                    render_seconds=float(data.get("render_seconds", 0.0)),
+                    jobs=int(data.get("jobs", os.cpu_count() or 1)))
     except (ValueError, KeyError, TypeError) as exc:
         raise NmsmError(f"{path}: not a chapter-times file ({exc})") from exc
 

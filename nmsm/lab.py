@@ -5,7 +5,9 @@
     nmsm lab --check                           start a server, run ``import nmsm`` in a
                                                kernel, stop: is this installation ready?
 
-The same as ``jupyter lab notebooks/`` from the repository root. The kernel is this
+The same as ``jupyter lab notebooks/`` from the repository root, with one addition: the
+chapters' expensive set-ups are cached (:mod:`nmsm.cache`, in ``~/.cache/nmsm`` unless
+``NMSM_CACHE_DIR`` says otherwise; empty turns it off), as ``nmsm book`` caches them. The kernel is this
 Python (``sys.executable``), so it imports this nmsm; the ipywidgets controls of the
 chapters need the ``jupyterlab_widgets`` extension, installed with ``ipywidgets``.
 """
@@ -41,6 +43,23 @@ def notebooks_dir() -> Path:
     current folder."""
     folder = Path(__file__).resolve().parents[1] / "notebooks"
     return folder if folder.is_dir() else Path.cwd()
+
+
+def user_cache_folder() -> Path:
+    """The learner's cache folder of a live session: ``$XDG_CACHE_HOME/nmsm``, else
+    ``~/.cache/nmsm``."""
+    base = os.environ.get("XDG_CACHE_HOME", "").strip()
+    return (Path(base).expanduser() if base else Path.home() / ".cache") / "nmsm"
+
+
+def lab_environment(environ=None) -> dict:
+    """The environment of the lab's server and kernels: ``environ`` (default this
+    process's) with the :mod:`nmsm.cache` turned on in :func:`user_cache_folder` unless
+    ``NMSM_CACHE_DIR`` is set already (empty: off), so that a chapter's expensive set-up
+    computed once is loaded by the next chapter and the next session."""
+    env = dict(os.environ if environ is None else environ)
+    env.setdefault("NMSM_CACHE_DIR", str(user_cache_folder()))
+    return env
 
 
 def missing_packages() -> list:
@@ -132,7 +151,7 @@ def smoke_test(notebook_dir=None, code="import nmsm\nprint(nmsm.__file__)",
     base = f"http://127.0.0.1:{port}"
     log = tempfile.TemporaryFile(mode="w+")
     runtime = tempfile.TemporaryDirectory(prefix="nmsm_lab_")   # connection files, cookie
-    env = {**os.environ, "JUPYTER_RUNTIME_DIR": runtime.name}
+    env = {**lab_environment(), "JUPYTER_RUNTIME_DIR": runtime.name}
     server = subprocess.Popen(lab_command(folder, port, open_browser=False, token=token)
                               + ["--ServerApp.ip=127.0.0.1"],
                               stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -207,6 +226,8 @@ def cli_main(argv) -> int:
               f"widgets extension {'found' if widgets else 'MISSING'}; {result['seconds']:.1f} s")
         return 0 if result["status"] == "ok" and widgets else 1
     try:
-        return subprocess.call(lab_command(folder, args.port, not args.no_browser))
+        print(f"nmsm lab: cache of the chapters' set-ups: {lab_environment()['NMSM_CACHE_DIR'] or 'off'}")
+        return subprocess.call(lab_command(folder, args.port, not args.no_browser),
+                               env=lab_environment())
     except KeyboardInterrupt:
         return 0

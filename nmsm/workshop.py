@@ -250,3 +250,107 @@ def glossary_html() -> str:
     rows = "".join("<tr>" + "".join(f"<td>{cell(str(v))}</td>" for v in row) + "</tr>"
                    for row in table.itertuples(index=False))
     return f'<table class="table"><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>'
+
+
+def warm_times(root=None) -> dict:
+    """``book/chapter_warm_times.json``: per cached chapter its cold and warm run times (s),
+    measured one after the other on the same machine (empty cache, then the cache the
+    first run filled), with the calibration loop beside each; and the chapters with
+    nothing to cache."""
+    from .book import REPO
+
+    path = (Path(root) if root is not None else REPO) / "book" / "chapter_warm_times.json"
+    try:
+        data = json.loads(path.read_text())
+        chapters = {str(k): {"cold": float(v["cold"]), "warm": float(v["warm"]),
+                             "cold_loop_seconds": float(v["cold_loop_seconds"]),
+                             "warm_loop_seconds": float(v["warm_loop_seconds"])}
+                    for k, v in data["chapters"].items()}
+        return {"chapters": chapters,
+                "nothing_to_cache": [str(s) for s in data["nothing_to_cache"]]}
+    except FileNotFoundError:
+        raise DataError("no measured warm-cache times (bench/chapter_cache_times.py writes "
+                        "them)", path=path) from None
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise DataError(f"not a warm-times file ({type(exc).__name__}: {exc})",
+                        path=path) from None
+
+
+def _about_minutes(seconds: float) -> str:
+    return "under 1 min" if seconds < 60 else f"about {max(1, round(seconds / 60))} min"
+
+
+def run_time_line(chapter: str, root=None) -> str:
+    """The sentence at a chapter's top: its cold run time on 2 cores (clean-clone build,
+    ``book/chapter_times.json``), and with the cache filled: the cold time times the
+    warm/cold ratio measured for that chapter (:func:`warm_times`, each time divided by the
+    calibration loop measured with it), or "nothing to cache"
+    for a chapter without a cached step; with the calibration loop of the cold
+    measurement."""
+    from .book import REPO, reference_times
+
+    reference = reference_times(Path(root) if root is not None else REPO)
+    if reference is None or chapter not in reference["chapters"]:
+        raise DataError(f"no measured run time for chapter '{chapter}'", column=chapter)
+    cold = reference["chapters"][chapter]
+    warm = warm_times(root)
+    if chapter in warm["chapters"]:
+        row = warm["chapters"][chapter]
+        if min(row.values()) <= 0:
+            raise DataError(f"chapter '{chapter}': times and loops must be positive ({row})",
+                            column=chapter)
+        # each run in units of its calibration loop: the machine's speed drifts between runs
+        ratio = (row["warm"] / row["warm_loop_seconds"]) / (row["cold"] / row["cold_loop_seconds"])
+        cache = f"{_about_minutes(cold * ratio)} with the cache filled"
+    elif chapter in warm["nothing_to_cache"]:
+        cache = "nothing to cache"
+    else:
+        raise DataError(f"chapter '{chapter}': neither a warm time nor listed as having "
+                        "nothing to cache", column=chapter)
+    return (f"Run time on {reference['jobs']} cores: {_about_minutes(cold)} ({cache})"
+            f" - measured on a machine whose calibration loop takes "
+            f"{reference['loop_seconds']:.1f} s")
+
+
+#: tag of the cell at a chapter's top that states its run time
+RUN_TIME_TAG = "run-time"
+
+
+def run_time_cell(chapter: str) -> dict:
+    """The notebook cell (nbformat 4, input hidden) that prints :func:`run_time_line`."""
+    source = (f"from IPython.display import Markdown\nfrom nmsm.workshop import run_time_line\n\n"
+              f"Markdown(\"*\" + run_time_line({chapter!r}) + \"*\")")
+    return {"cell_type": "code", "execution_count": None, "outputs": [],
+            "metadata": {"tags": ["hide-input", RUN_TIME_TAG]},
+            "source": source.splitlines(True)}
+
+
+def insert_run_time_cell(path) -> bool:
+    """Put :func:`run_time_cell` at the top of the chapter notebook ``path`` (after its
+    title and its objectives cell), replacing a cell tagged :data:`RUN_TIME_TAG` if there
+    is one: running it again changes nothing. The rest of the file is kept as it is
+    (written as the chapters are: JSON, one-space indent). Returns whether it changed."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+        nb = json.loads(text)
+        cells = [c for c in nb["cells"]
+                 if RUN_TIME_TAG not in c.get("metadata", {}).get("tags", [])]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise DataError(f"not a notebook ({type(exc).__name__}: {exc})", path=path) from None
+    at = next((i + 1 for i, c in enumerate(cells)
+               if "objectives" in c.get("metadata", {}).get("tags", [])), 1)
+    cell = run_time_cell(path.stem)
+    if any("id" in c for c in cells):
+        cell = {"cell_type": cell["cell_type"], "execution_count": None, "id": RUN_TIME_TAG,
+                **{k: v for k, v in cell.items() if k not in ("cell_type", "execution_count")}}
+    cells.insert(min(at, len(cells)), cell)
+    nb["cells"] = cells
+    after = json.dumps(nb, indent=1, ensure_ascii=False) + "\n"
+    if after == text:
+        return False
+    from .runtime import atomic_write
+
+    with atomic_write(path) as fh:
+        fh.write(after)
+    return True
