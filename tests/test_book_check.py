@@ -166,3 +166,27 @@ def test_redirect_pages_are_not_checked(tmp_path):
     _tree(tmp_path, {"index.html": '<meta http-equiv="Refresh" content="0; url=book/intro.html" />',
                      "book/intro.html": _page("hello"), "_static/x.html": "x"})
     assert book_check.pages_to_check(tmp_path) == ["book/intro.html"]
+
+
+def test_the_built_chapter_1_passes_every_check(tmp_path):
+    """Chapter 1 executed and rendered as ``nmsm book`` does (the book's pages and chapter 1
+    only), then every check of the built book: its equations (primes included) typeset,
+    figures loaded, toggles working, links and anchors resolved, the notebook offered for
+    download, and the search page answering."""
+    shutil.copytree(ROOT / "book", tmp_path / "book",
+                    ignore=shutil.ignore_patterns("_build", "_toc.yml", "chapter_times.json"))
+    (tmp_path / "notebooks").mkdir()
+    shutil.copy(ROOT / "notebooks" / "01_data_processing.ipynb", tmp_path / "notebooks")
+    (tmp_path / "book" / "_toc.yml").write_text(
+        "format: jb-book\nroot: book/intro\nchapters:\n  - file: notebooks/01_data_processing\n"
+        "  - file: book/references\n")
+    html_dir = book.build_book(jobs=1, root=tmp_path).parent
+    lines = []
+    failures = book_check.check_book(html_dir, jobs=2, query="synergy", log=lines.append)
+    assert failures == []
+    assert [line.split(":")[0] for line in lines] == ["book check, links",
+                                                      "book check, downloads",
+                                                      "book check, browser"]
+    page = (html_dir / "notebooks" / "01_data_processing.html").read_text()
+    assert page.count('class="math notranslate') > 20 and "<details" in page
+    assert "_sources/notebooks/01_data_processing.ipynb" in page
