@@ -6,21 +6,22 @@
 the page and what failed:
 
 - **in a browser** (:func:`browser_check`): every page is opened by headless Chromium
-  from a copy of the HTML tree into which a checking script is injected; after the page
-  has loaded (MathJax typeset, 3D scenes drawn, or a deadline in page time) the script
-  writes its verdict as JSON into the page, which Chromium prints (``--dump-dom``). It
+  (:class:`Browser`, driven over the DevTools protocol) from a copy of the HTML tree into
+  which a checking script is injected; once the page has loaded and MathJax has typeset
+  it (or :data:`PAGE_DEADLINE_MS` has passed), the script loads the embedded 3D scenes
+  one at a time and then writes its verdict as JSON into the page, which is read back. It
   asserts: no error or traceback output; every image loads (figures wider than
-  :data:`MIN_FIGURE_WIDTH` px); every formula typeset (no raw ``$$``, ``\\(`` or ``\\[``
-  left in the visible text); every embedded 3D scene (an iframe) draws a canvas that is
-  not blank; every collapsed cell (``<details>``, e.g. "Show the solution") opens and
-  closes; and ``search.html?q=WORD`` lists results.
+  :data:`MIN_FIGURE_WIDTH` px); every formula typeset (no MathJax error, no raw ``$$``,
+  ``\\(`` or ``\\[`` left in the visible text); every embedded 3D scene (an iframe) draws
+  a canvas that is not blank; every collapsed cell (``<details>``, e.g. "Show the
+  solution") opens and closes; and ``search.html?q=WORD`` lists results.
 - **offline, in the files** (:func:`link_check`, :func:`download_check`): every local
   ``href``/``src`` names a file of the tree and every ``#anchor`` an id of its target page;
   every chapter page offers its notebook (``.ipynb``) for download, and the file exists.
 
-Chromium runs with ``--headless --no-sandbox --disable-gpu`` and a virtual-time budget
-(:func:`run_chromium`, shared with the viewer's screenshot test); a renderer that stalls
-(no exit within a wall-clock limit) is killed with its process group and run again.
+Chromium runs with ``--headless --no-sandbox --disable-gpu`` (WebGL in software); a page
+without a verdict in time is opened once more before it fails. :func:`run_chromium` runs
+it once with a virtual-time budget for a screenshot (the viewer's test).
 """
 from __future__ import annotations
 
@@ -72,11 +73,11 @@ def chromium_path() -> str:
     return found
 
 
-def run_chromium(url: str, budget_ms: int, *, screenshot=None, window=(1280, 900),
-                 stall_seconds: float = STALL_SECONDS) -> str | None:
-    """Run headless Chromium once on ``url`` for ``budget_ms`` of virtual time; return the
-    page's DOM (``--dump-dom``), or ``""`` after writing a PNG to ``screenshot``; None if
-    Chromium stalled (killed after ``stall_seconds``: the caller tries again).
+def run_chromium(url: str, budget_ms: int, screenshot, *, window=(1280, 900),
+                 stall_seconds: float = STALL_SECONDS) -> bool | None:
+    """Run headless Chromium once on ``url`` for ``budget_ms`` of virtual time and write a
+    PNG screenshot to ``screenshot``; True when Chromium ended, None if it stalled (killed
+    after ``stall_seconds`` of wall time: the caller tries again).
 
     Chromium's helper processes may outlive a killed browser and keep writing to the
     profile: it runs in its own process group, which is killed afterwards."""
@@ -86,24 +87,21 @@ def run_chromium(url: str, budget_ms: int, *, screenshot=None, window=(1280, 900
                "--disable-component-update", "--disable-sync",
                "--allow-file-access-from-files", f"--user-data-dir={profile}",
                f"--window-size={window[0]},{window[1]}",
-               f"--virtual-time-budget={int(budget_ms)}"]
-        cmd += [f"--screenshot={screenshot}"] if screenshot is not None else ["--dump-dom"]
-        with tempfile.TemporaryFile() as out:
-            browser = subprocess.Popen(cmd + [url], stdout=out, stderr=subprocess.DEVNULL,
-                                       start_new_session=True)
+               f"--virtual-time-budget={int(budget_ms)}", f"--screenshot={screenshot}", url]
+        browser = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                   start_new_session=True)
+        try:
+            browser.wait(timeout=stall_seconds)
+        except subprocess.TimeoutExpired:
+            os.killpg(browser.pid, signal.SIGKILL)
+            browser.wait()
+            return None
+        finally:
             try:
-                browser.wait(timeout=stall_seconds)
-            except subprocess.TimeoutExpired:
                 os.killpg(browser.pid, signal.SIGKILL)
-                browser.wait()
-                return None
-            finally:
-                try:
-                    os.killpg(browser.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            out.seek(0)
-            return out.read().decode("utf-8", "replace") if screenshot is None else ""
+            except ProcessLookupError:
+                pass
+        return True
 
 
 class Browser:

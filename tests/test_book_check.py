@@ -48,7 +48,9 @@ def _scene(doc):
 
 @pytest.fixture(scope="module")
 def checked(tmp_path_factory):
-    """Every synthetic page checked in one browser run: {page: [what failed]}."""
+    """Every synthetic page checked in one browser run: {page: [what failed]}. A blank
+    scene or a missing MathJax is given up after 20 s (a loaded machine typesets the good
+    pages well within that)."""
     tmp = tmp_path_factory.mktemp("pages")
     matplotlib.image.imsave(tmp / "figure.png", np.random.default_rng(0).random((60, 120)))
     matplotlib.image.imsave(tmp / "icon.png", np.zeros((20, 20)))
@@ -79,7 +81,7 @@ def checked(tmp_path_factory):
     for name, text in pages.items():
         (tmp / name).write_text(text)
     failures = book_check.browser_check(tmp, pages=sorted(pages), query=None, jobs=2,
-                                        deadline_ms=6000, wait_seconds=120)
+                                        deadline_ms=20000, wait_seconds=180)
     found = {name: [] for name in pages}
     for f in failures:
         found[f.page].append(f.what)
