@@ -19,9 +19,10 @@ the page and what failed:
   ``href``/``src`` names a file of the tree and every ``#anchor`` an id of its target page;
   every chapter page offers its notebook (``.ipynb``) for download, and the file exists.
 
-Chromium runs with ``--headless --no-sandbox --disable-gpu`` (WebGL in software); a page
-without a verdict in time is opened once more before it fails. :func:`run_chromium` runs
-it once with a virtual-time budget for a screenshot (the viewer's test).
+Chromium runs with ``--headless --no-sandbox --disable-gpu`` (WebGL in software), the
+flags of the viewer's screenshot test, in its own process group (killed afterwards: helper
+processes may outlive the browser); a page without a verdict in time is opened once more
+before it fails.
 """
 from __future__ import annotations
 
@@ -48,8 +49,6 @@ MIN_FIGURE_WIDTH = 50
 #: time (ms) the checking script waits for MathJax, scenes and search results (a scene
 #: is drawn in software: seconds on an idle machine, a minute on a loaded one)
 PAGE_DEADLINE_MS = 90000
-#: wall-clock seconds after which a Chromium run counts as stalled
-STALL_SECONDS = 90
 #: id of the element the checking script writes its verdict into
 VERDICT_ID = "nmsm-check-verdict"
 
@@ -71,37 +70,6 @@ def chromium_path() -> str:
     if found is None:
         raise NmsmError("headless Chromium is needed: apt-get install -y chromium")
     return found
-
-
-def run_chromium(url: str, budget_ms: int, screenshot, *, window=(1280, 900),
-                 stall_seconds: float = STALL_SECONDS) -> bool | None:
-    """Run headless Chromium once on ``url`` for ``budget_ms`` of virtual time and write a
-    PNG screenshot to ``screenshot``; True when Chromium ended, None if it stalled (killed
-    after ``stall_seconds`` of wall time: the caller tries again).
-
-    Chromium's helper processes may outlive a killed browser and keep writing to the
-    profile: it runs in its own process group, which is killed afterwards."""
-    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
-        cmd = [chromium_path(), "--headless", "--no-sandbox", "--disable-gpu",
-               "--disable-quic", "--no-first-run", "--disable-background-networking",
-               "--disable-component-update", "--disable-sync",
-               "--allow-file-access-from-files", f"--user-data-dir={profile}",
-               f"--window-size={window[0]},{window[1]}",
-               f"--virtual-time-budget={int(budget_ms)}", f"--screenshot={screenshot}", url]
-        browser = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                   start_new_session=True)
-        try:
-            browser.wait(timeout=stall_seconds)
-        except subprocess.TimeoutExpired:
-            os.killpg(browser.pid, signal.SIGKILL)
-            browser.wait()
-            return None
-        finally:
-            try:
-                os.killpg(browser.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        return True
 
 
 class Browser:

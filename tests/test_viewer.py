@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 import warnings
@@ -386,13 +387,31 @@ def _screenshot(html_path, png_path, budget_ms):
         pytest.skip(message)
     if os.path.exists(png_path):
         os.remove(png_path)
-    # a drawn page is shot in 7-15 s of wall time; Chromium's software renderer stalls now
-    # and then (seen in ~1 of 4 runs on 2 cores) and writes nothing: None, try again
-    from nmsm.book_check import run_chromium
-
-    if run_chromium(f"file://{html_path}", budget_ms, png_path, window=(640, 400),
-                    stall_seconds=45) is None:
-        return None
+    # Chromium's helper processes may outlive a killed browser and keep writing to the
+    # profile: run it in its own process group, kill the group, tolerate cleanup errors
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
+        browser = subprocess.Popen([chromium, "--headless", "--no-sandbox", "--disable-gpu",
+                                    "--disable-quic", "--no-first-run",
+                                    "--disable-background-networking",
+                                    "--disable-component-update", "--disable-sync",
+                                    f"--user-data-dir={profile}", "--window-size=640,400",
+                                    f"--virtual-time-budget={budget_ms}",
+                                    f"--screenshot={png_path}", f"file://{html_path}"],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                   start_new_session=True)
+        try:
+            # a drawn page is shot in 7-15 s of wall time; Chromium's software renderer
+            # stalls now and then (seen in ~1 of 4 runs on 2 cores) and writes nothing
+            browser.wait(timeout=45)
+        except subprocess.TimeoutExpired:
+            os.killpg(browser.pid, signal.SIGKILL)
+            browser.wait()
+            return None  # a stalled software renderer: the caller tries again
+        finally:
+            try:
+                os.killpg(browser.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
     import matplotlib.image
 
     assert os.path.isfile(png_path), "Chromium wrote no screenshot"
