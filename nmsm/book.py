@@ -19,6 +19,10 @@ of the calibration loop, :func:`calibration_loop_seconds`) and written to
 duration on this machine from ``book/chapter_times.json`` (chapter times measured once,
 with the calibration loop's time on that machine) scaled by this machine's loop time.
 
+``python -m nmsm.book_check`` then checks the built book as a learner sees it (headless
+Chromium: errors, figures, equations, 3D scenes, solution toggles, search; and offline:
+internal links, anchors, the notebook downloads), see :mod:`nmsm.book_check`.
+
 The chapters are independent (each computes or loads what it needs and writes only into
 its own temporary folders), so the order and the number of parallel kernels change the
 wall time, not the results. Kernels run with one BLAS thread each
