@@ -283,8 +283,8 @@ def _about_minutes(seconds: float) -> str:
 def run_time_line(chapter: str, root=None) -> str:
     """The sentence at a chapter's top: its cold run time on 2 cores (clean-clone build,
     ``book/chapter_times.json``), and with the cache filled: the cold time times the
-    warm/cold ratio measured for that chapter (:func:`warm_times`, each time divided by the
-    calibration loop measured with it), or "nothing to cache"
+    warm/cold ratio measured for that chapter (:func:`warm_times`: two runs back to back),
+    or "nothing to cache"
     for a chapter without a cached step; with the calibration loop of the cold
     measurement."""
     from .book import REPO, reference_times
@@ -299,9 +299,9 @@ def run_time_line(chapter: str, root=None) -> str:
         if min(row.values()) <= 0:
             raise DataError(f"chapter '{chapter}': times and loops must be positive ({row})",
                             column=chapter)
-        # each run in units of its calibration loop: the machine's speed drifts between runs
-        ratio = (row["warm"] / row["warm_loop_seconds"]) / (row["cold"] / row["cold_loop_seconds"])
-        cache = f"{_about_minutes(cold * ratio)} with the cache filled"
+        # the two runs back to back: their ratio, not a loop-scaled one (on a loaded machine
+        # the loop timed beside a long run says little about the load during it)
+        cache = f"{_about_minutes(cold * row['warm'] / row['cold'])} with the cache filled"
     elif chapter in warm["nothing_to_cache"]:
         cache = "nothing to cache"
     else:

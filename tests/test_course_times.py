@@ -13,13 +13,13 @@ ROOT = Path(__file__).resolve().parent.parent
 CHAPTERS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
 
 
-def _times(root, cold: dict, warm: dict, nothing=(), warm_loop=3.0):
+def _times(root, cold: dict, warm: dict, nothing=()):
     (root / "book").mkdir(parents=True, exist_ok=True)
     (root / "book" / "chapter_times.json").write_text(json.dumps(
         {"loop_seconds": 1.5, "jobs": 2, "render_seconds": 1.0, "chapters": cold}))
     (root / "book" / "chapter_warm_times.json").write_text(json.dumps(
         {"nothing_to_cache": list(nothing), "chapters": {
-            k: {"cold": c, "warm": w, "cold_loop_seconds": 3.0, "warm_loop_seconds": warm_loop}
+            k: {"cold": c, "warm": w, "cold_loop_seconds": 3.0, "warm_loop_seconds": 3.0}
             for k, (c, w) in warm.items()}}))
     return root
 
@@ -27,16 +27,13 @@ def _times(root, cold: dict, warm: dict, nothing=(), warm_loop=3.0):
 def test_run_time_line_scales_the_clean_build_time_by_the_measured_warm_ratio(tmp_path):
     root = _times(tmp_path, {"06_x": 300.0, "01_y": 40.0, "02_z": 100.0},
                   {"06_x": (600.0, 360.0)}, nothing=["01_y"])
-    # 300 s cold; warm/cold measured on a slower machine: 360/600 = 0.6 -> 180 s
+    # 300 s cold; warm/cold measured back to back on a slower machine: 360/600 = 0.6 -> 180 s
     assert workshop.run_time_line("06_x", root) == (
         "Run time on 2 cores: about 5 min (about 3 min with the cache filled) - measured on "
         "a machine whose calibration loop takes 1.5 s")
     assert workshop.run_time_line("01_y", root) == (
         "Run time on 2 cores: under 1 min (nothing to cache) - measured on a machine whose "
         "calibration loop takes 1.5 s")
-    # the warm run on a machine twice as slow (its loop 6 s): 360/2 / 600 = 0.3 -> 90 s
-    root2 = _times(tmp_path / "slow", {"06_x": 300.0}, {"06_x": (600.0, 360.0)}, warm_loop=6.0)
-    assert "(about 2 min with the cache filled)" in workshop.run_time_line("06_x", root2)
     with pytest.raises(DataError, match="02_z.*neither a warm time nor"):
         workshop.run_time_line("02_z", root)
     with pytest.raises(DataError, match="no measured run time for chapter '03_w'"):
