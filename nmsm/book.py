@@ -22,6 +22,10 @@ with the calibration loop's time on that machine) scaled by this machine's loop 
 Chapters quote the numbers of their runs in the text through :func:`glue` (myst-nb's glue
 with plain Python values), so the rendered prose shows what the executed cells computed.
 
+``python -m nmsm.book_check`` then checks the built book as a learner sees it (headless
+Chromium: errors, figures, equations, 3D scenes, solution toggles, search; and offline:
+internal links, anchors, the notebook downloads), see :mod:`nmsm.book_check`.
+
 The chapters are independent (each computes or loads what it needs and writes only into
 its own temporary folders), so the order and the number of parallel kernels change the
 wall time, not the results. Kernels run with one BLAS thread each
@@ -118,7 +122,8 @@ def schedule(durations: dict, jobs: int) -> tuple[list, float]:
 
 
 def reference_times(root: Path = REPO) -> dict | None:
-    """``book/chapter_times.json``: measured chapter times and the loop time they go with."""
+    """``book/chapter_times.json``: measured chapter times, the loop time and the number of
+    kernels (cores) they go with."""
     path = root / "book" / "chapter_times.json"
     if not path.is_file():
         return None
@@ -126,7 +131,8 @@ def reference_times(root: Path = REPO) -> dict | None:
         data = json.loads(path.read_text())
         return dict(loop_seconds=float(data["loop_seconds"]),
                     chapters={str(k): float(v) for k, v in data["chapters"].items()},
-                    render_seconds=float(data.get("render_seconds", 0.0)))
+                    render_seconds=float(data.get("render_seconds", 0.0)),
+                    jobs=int(data.get("jobs", os.cpu_count() or 1)))
     except (ValueError, KeyError, TypeError) as exc:
         raise NmsmError(f"{path}: not a chapter-times file ({exc})") from exc
 
@@ -302,6 +308,10 @@ def generated_config(build: Path, config_file: Path) -> Path:
                 "ignoreClass": "tex2jax_ignore|mathjax_ignore",
             },
             "messageStyle": "none",
+            # the package ships the STIX-Web fonts only: with MathJax's default (TeX
+            # fonts) a prime (f', f'') fails with "[Math Processing Error]" in Chromium
+            "HTML-CSS": {"availableFonts": ["STIX"], "preferredFont": "STIX",
+                         "webFont": "STIX-Web", "imageFont": None},
         }
     path = build / "_config_generated.yml"
     path.write_text(yaml.safe_dump(config, sort_keys=False))
