@@ -36,7 +36,7 @@ def chapters_with_cached_steps(steps) -> tuple:
     """(chapters calling a cached step, chapters calling none), by their code cells."""
     uses, none = [], []
     for path in chapter_paths(ROOT):
-        if not re.fullmatch(r"\d\d_.*", path.stem):
+        if not re.fullmatch(r"\d\d[a-z]?_.*", path.stem):
             continue
         code = "".join("".join(c["source"]) for c in json.loads(path.read_text())["cells"]
                        if c["cell_type"] == "code")
