@@ -13,5 +13,6 @@ chapters:
   - file: notebooks/08_metabolic_cost
   - file: notebooks/08a_compliant_tendons_and_minimum_energy
   - file: notebooks/09_pelvic_sarcoma_study
+  - file: notebooks/10_grand_challenge
   - file: notebooks/speed
   - file: book/references
