@@ -10,7 +10,7 @@ from nmsm import lab, workshop
 from nmsm.errors import DataError
 
 ROOT = Path(__file__).resolve().parent.parent
-CHAPTERS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+CHAPTERS = sorted((ROOT / "notebooks").glob("[0-9][0-9]*_*.ipynb"))
 
 
 def _times(root, cold: dict, warm: dict, nothing=()):
@@ -64,10 +64,21 @@ def test_every_chapter_of_the_book_has_its_run_time_line():
             assert row["warm"] < row["cold"]
 
 
+def _without_run_time_cell(path, copy):
+    """``path`` written to ``copy`` without its run-time cell; the chapter's cells left."""
+    notebook = json.loads(path.read_text())
+    tagged = [c for c in notebook["cells"]
+              if workshop.RUN_TIME_TAG in c["metadata"].get("tags", [])]
+    assert len(tagged) == 1, f"{path.name}: {len(tagged)} run-time cells, expected one"
+    notebook["cells"] = [c for c in notebook["cells"] if c is not tagged[0]]
+    copy.write_text(json.dumps(notebook, indent=1, ensure_ascii=False) + "\n")
+    return notebook["cells"]
+
+
 def test_the_run_time_cell_goes_to_the_top_once(tmp_path):
     for path in CHAPTERS:
         copy = tmp_path / path.name
-        shutil.copy(path, copy)
+        original = _without_run_time_cell(path, copy)   # each chapter has exactly one
         assert workshop.insert_run_time_cell(copy) is True
         assert workshop.insert_run_time_cell(copy) is False      # a rerun changes nothing
         cells = json.loads(copy.read_text())["cells"]
@@ -79,9 +90,10 @@ def test_the_run_time_cell_goes_to_the_top_once(tmp_path):
         assert tagged[0] == (objectives[0] + 1 if objectives else 1)
         cell = cells[tagged[0]]
         assert "hide-input" in cell["metadata"]["tags"] and cell["outputs"] == []
-        # the rest of the notebook is unchanged
-        original = json.loads(path.read_text())["cells"]
+        # the rest of the notebook is unchanged, and the cell is the chapter's own
         assert cells[:tagged[0]] + cells[tagged[0] + 1:] == original
+        assert cell == [c for c in json.loads(path.read_text())["cells"]
+                        if workshop.RUN_TIME_TAG in c["metadata"].get("tags", [])][0]
         # the cell runs and shows the chapter's line
         namespace = {}
         exec("".join(cell["source"]).replace("Markdown(", "shown = ("), namespace)
