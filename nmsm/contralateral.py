@@ -386,32 +386,46 @@ def left_leg_from_mtp(mtp_result, right_parameters: MuscleParameters, model_path
     inverse-dynamics moments (``IDData/gait_1.sto``, or ``joint_moments``: a DataFrame
     with a ``<coordinate>_moment`` column per left coordinate on the result's time) of the
     mirrored coordinates are matched. ``options`` go to :func:`estimate_left_activations`."""
-    from . import io
     from .datasets import uf_subject_3
-    from .model import Model
 
     root = uf_subject_3()
     model_path = Path(model_path or root / "models" / "UF_Subject_3_Scaled.osim")
     time = np.asarray(mtp_result.time, float)
     left_parameters = transfer_parameters(mtp_result.muscle_parameters(right_parameters))
     left_coordinates = [left_name(c) for c in mtp_result.coordinates]
+    lengths, arms, measured = sample_cycle_geometry(model_path, left_parameters.names,
+                                                    left_coordinates, time, joint_moments)
+    return estimate_left_activations(
+        time, np.clip(mtp_result.activations, 0.0, 1.0), lengths, arms, measured,
+        left_parameters, left_coordinates, n_harmonics=n_harmonics,
+        deviation_weight=deviation_weight, **options)
+
+
+def sample_cycle_geometry(model_path, muscle_names, coordinates, time, joint_moments=None):
+    """The sample's gait cycle (gait_1) on ``model_path`` at the frames ``time`` (s):
+    muscle-tendon lengths (frames, muscles) and moment arms (frames, muscles, coordinates)
+    in m from OpenSim at the IK poses, and the inverse-dynamics moments of ``coordinates``
+    (``IDData/gait_1.sto``, or ``joint_moments``: a DataFrame with a ``<coordinate>_moment``
+    column each) as a DataFrame, N m."""
+    from . import io
+    from .datasets import uf_subject_3
+    from .model import Model
+
+    root = uf_subject_3()
     model = Model.load(model_path)
     ik_path = root / "preprocessed" / "IKData" / "gait_1.sto"
     kinematics = io.on_frames(io.read_storage(ik_path, model=str(model_path),
                                               to_radians=True), time, ik_path)
-    lengths, arms = model.muscle_geometry(model.poses(kinematics), left_parameters.names,
-                                          left_coordinates)
+    lengths, arms = model.muscle_geometry(model.poses(kinematics), list(muscle_names),
+                                          list(coordinates))
     id_path = root / "preprocessed" / "IDData" / "gait_1.sto"
     if joint_moments is None:
         joint_moments = io.read_storage(id_path)
     else:
         id_path = "joint_moments"
-    moments = io.on_frames(joint_moments, time, id_path)
-    measured = io.pick_columns(moments, left_coordinates, id_path, suffixes=("_moment",))
-    return estimate_left_activations(
-        time, np.clip(mtp_result.activations, 0.0, 1.0), lengths, arms, measured,
-        left_parameters, left_coordinates, n_harmonics=n_harmonics,
-        deviation_weight=deviation_weight, **options)
+    measured = io.pick_columns(io.on_frames(joint_moments, time, id_path), list(coordinates),
+                               id_path, suffixes=("_moment",))
+    return lengths, arms, measured
 
 
 def sample_left_leg(n_samples=400, max_degree=4, mtp_iterations=25, n_harmonics=8,

@@ -342,13 +342,17 @@ def model_moments(activations, data: NCPData, pennation="constant_angle") -> np.
     return _moments_numpy(data)(_forces_numpy(data, pennation)(A))
 
 
-def _initial_guess(data: NCPData, layout: _Layout, basis, rng, from_nmf: bool,
-                   nmf_restarts: int, seed: int):
-    weights, nodes = {}, {}
+def group_starts(data: NCPData, groups: dict, k: int, basis, rng, from_nmf: bool,
+                 nmf_restarts: int, seed: int) -> dict:
+    """Start of a synergy optimization, per group: {group: (weights (k, m), spline nodes
+    (n_nodes, k))} - from the NMF of the group's tracked activations (untracked muscles at
+    a small weight, rows summing to 1), or random (``rng``) when ``from_nmf`` is false or
+    the group tracks fewer than ``k`` muscles. ``basis``: (frames, n_nodes)."""
     tracked = set(data.tracked_muscles)
     mean_activation = float(np.mean(data.activations.to_numpy())) if tracked else 0.05
-    for g, muscles in layout.groups.items():
-        k, m = layout.k, len(muscles)
+    out = {}
+    for g, muscles in groups.items():
+        m = len(muscles)
         cols = [j for j, name in enumerate(muscles) if name in tracked]
         if from_nmf and len(cols) >= k:
             fit = nmf(data.activations[[muscles[j] for j in cols]].to_numpy(), k,
@@ -361,8 +365,17 @@ def _initial_guess(data: NCPData, layout: _Layout, basis, rng, from_nmf: bool,
         else:
             W = rng.uniform(0.05, 1.0, (k, m))
             W /= W.sum(axis=1, keepdims=True)
-            B = rng.uniform(0.0, 2.0 * mean_activation * m / k, (layout.n_nodes, k))
-        weights[g], nodes[g] = W, np.maximum(B, 1e-6)
+            B = rng.uniform(0.0, 2.0 * mean_activation * m / k, (basis.shape[1], k))
+        out[g] = (W, np.maximum(B, 1e-6))
+    return out
+
+
+def _initial_guess(data: NCPData, layout: _Layout, basis, rng, from_nmf: bool,
+                   nmf_restarts: int, seed: int):
+    starts = group_starts(data, layout.groups, layout.k, basis, rng, from_nmf, nmf_restarts,
+                          seed)
+    weights = {g: W for g, (W, _) in starts.items()}
+    nodes = {g: B for g, (_, B) in starts.items()}
     if layout.mirror:  # start the shared weights from the mean of both sides' NMF
         right, left, inverse = layout.mirror
         index = np.argsort(inverse)  # left column of each right muscle

@@ -152,31 +152,10 @@ def _sides(data: NCPData, groups: dict | None) -> dict:
 
 
 def _start(data, groups, k, basis, rng, from_nmf, nmf_restarts, seed):
-    """Weights (k, m) and nodes (n_nodes, k) per side: from the NMF of the side's tracked
-    activations (the untracked muscles at a small weight), or random."""
-    from .ncp import fit_nodes
-    from .synergies import nmf
+    """Weights (k, m) and nodes (n_nodes, k) per side (:func:`nmsm.ncp.group_starts`)."""
+    from .ncp import group_starts
 
-    tracked = set(data.tracked_muscles)
-    mean = float(np.mean(data.activations.to_numpy())) if tracked else 0.05
-    out = {}
-    for g, muscles in groups.items():
-        m = len(muscles)
-        cols = [j for j, name in enumerate(muscles) if name in tracked]
-        if from_nmf and len(cols) >= k:
-            fit = nmf(data.activations[[muscles[j] for j in cols]].to_numpy(), k,
-                      restarts=nmf_restarts, seed=seed)
-            W = np.full((k, m), 0.02 / m)
-            W[:, cols] = fit.weights
-            S = fit.synergy_activations * W.sum(axis=1)[None, :]
-            W = W / W.sum(axis=1, keepdims=True)
-            nodes = fit_nodes(basis, S)
-        else:
-            W = rng.uniform(0.05, 1.0, (k, m))
-            W /= W.sum(axis=1, keepdims=True)
-            nodes = rng.uniform(0.0, 2.0 * mean * m / k, (basis.shape[1], k))
-        out[g] = (W, np.maximum(nodes, 1e-6))
-    return out
+    return group_starts(data, groups, k, basis, rng, from_nmf, nmf_restarts, seed)
 
 
 def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGIES,
@@ -396,13 +375,9 @@ def trunk_data(mtp_result, right_parameters: MuscleParameters, left_estimate, mo
     ``model_path`` (default :func:`nmsm.trunk_muscles.sample_model`) at the cycle's poses
     (``IKData/gait_1.sto``); inverse-dynamics moments ``IDData/gait_1.sto`` (or
     ``joint_moments``: a DataFrame of ``<coordinate>_moment`` columns)."""
-    from . import io
-    from .contralateral import transfer_parameters
-    from .datasets import uf_subject_3
-    from .model import Model
+    from .contralateral import sample_cycle_geometry, transfer_parameters
     from .trunk_muscles import sample_model
 
-    root = uf_subject_3()
     model_path = Path(model_path or sample_model())
     time = np.asarray(mtp_result.time, float)
     if (len(left_estimate.time) != len(time)
@@ -418,19 +393,8 @@ def trunk_data(mtp_result, right_parameters: MuscleParameters, left_estimate, mo
     parameters = combine_parameters(right, left, back)
     coordinates = (list(mtp_result.coordinates) + list(left_estimate.coordinates)
                    + list(LUMBAR_COORDINATES))
-    model = Model.load(model_path)
-    ik_path = root / "preprocessed" / "IKData" / "gait_1.sto"
-    kinematics = io.on_frames(io.read_storage(ik_path, model=str(model_path),
-                                              to_radians=True), time, ik_path)
-    lengths, arms = model.muscle_geometry(model.poses(kinematics), list(parameters.names),
-                                          coordinates)
-    id_path = root / "preprocessed" / "IDData" / "gait_1.sto"
-    if joint_moments is None:
-        joint_moments = io.read_storage(id_path)
-    else:
-        id_path = "joint_moments"
-    measured = io.pick_columns(io.on_frames(joint_moments, time, id_path), coordinates,
-                               id_path, suffixes=("_moment",))
+    lengths, arms, measured = sample_cycle_geometry(model_path, parameters.names,
+                                                    coordinates, time, joint_moments)
     index = pd.Index(time, name="time")
     activations = pd.concat(
         [pd.DataFrame(np.clip(np.asarray(mtp_result.activations, float), 0.0, 1.0),
