@@ -58,7 +58,7 @@ import pandas as pd
 from . import gait
 from .errors import DataError, ModelError, SettingsError, SolverError
 from .results import read_metadata, write_metadata
-from .runtime import atomic_write, progress, write_json
+from .runtime import atomic_write, lock_folder, progress, write_json
 
 #: Table 4.2 muscle (removed on the operated side) -> this model's right-leg muscles.
 RESECTION_TABLE = {
@@ -391,7 +391,9 @@ def run_study(model, data, reference, muscles, body_mass, strengths=PSOAS_STRENG
     the resected muscles removed and psoas scaled, warm-started from the reference,
     ``design_options`` passed on. With ``results_dir`` every case has its folder
     (:func:`case_folder`; the design result plus ``case.json``); a finished case (its
-    ``case.json`` says converged) is loaded, not recomputed. A case that does not
+    ``case.json`` says converged) is loaded, not recomputed; the folder is claimed for this
+    run (:func:`nmsm.runtime.lock_folder`: a second run into it is refused, a killed run's
+    lock and temporary files are cleared). A case that does not
     converge (:class:`SolverError`) is listed in ``failed`` and left out of the table.
     ``design``, ``outcome_function``: the design function and the outcomes of one result
     (defaults :func:`nmsm.ocp.design`, :func:`outcomes`).
@@ -415,6 +417,10 @@ def run_study(model, data, reference, muscles, body_mass, strengths=PSOAS_STRENG
     strengths = [float(s) for s in strengths]
     if modeled:
         design_options = dict(design_options, contact=contact)
+    if results_dir is not None:
+        # one run per study folder; a killed run's lock is taken over and its
+        # temporary files (in the case folders too) removed
+        lock_folder(results_dir)
     rows = {"pre-surgery": outcome_function(reference, muscles, body_mass, belt_speed)}
     cases, failed, seconds = {}, {}, {}
     for s in progress(strengths, desc="psoas strengths", disable=not show_progress):

@@ -257,6 +257,11 @@ def test_the_objectives_come_from_the_chapters():
     from nmsm import workshop as w
 
     table = w.objectives()
-    assert table.chapter.nunique() == 9 and table.groupby("chapter").size().between(3, 5).all()
+    tagged = [p for p in sorted((ROOT / "notebooks").glob("*.ipynb"))
+              if any("objectives" in c["metadata"].get("tags", [])
+                     for c in json.loads(p.read_text())["cells"])]
+    assert len(tagged) >= 10      # chapters 1-10 state their objectives
+    assert table.chapter.nunique() == len(tagged)
+    assert table.groupby("chapter").size().between(3, 5).all()
     assert len(w.exercise_table()) == len(IDS)
     assert w.glossary().symbol.str.startswith("$").all()
