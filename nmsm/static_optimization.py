@@ -40,12 +40,14 @@ moments. The problem is not convex; it is solved frame by frame by IPOPT from se
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import muscle
+from .console import console_to
 from .errors import DataError, SolverError
 # readers of the reference pipeline's files, public names of this module too
 from .reference_files import read_muscle_analysis, read_osimx_parameters  # noqa: F401
@@ -258,19 +260,21 @@ def solve_with_qpoases(a_map, b, target, reserve_optimal_moment=0.01,
     n_frames, n_coords, n_muscles = a_map.shape
     r_opt = np.broadcast_to(np.asarray(reserve_optimal_moment, float), (n_coords,))
     h = np.diag(np.concatenate([np.full(n_muscles, 2.0), 2.0 / r_opt ** 2]))
-    solver = ca.conic("so_qp", "qpoases",
-                      {"h": ca.DM(h).sparsity(),
-                       "a": ca.DM(np.ones((n_coords, n_muscles + n_coords))).sparsity()},
-                      {"printLevel": "none", "error_on_fail": True})
     lbx = np.concatenate([np.full(n_muscles, activation_bounds[0]), np.full(n_coords, -np.inf)])
     ubx = np.concatenate([np.full(n_muscles, activation_bounds[1]), np.full(n_coords, np.inf)])
     x = np.zeros((n_frames, n_muscles + n_coords))
-    for k in range(n_frames):
-        rhs = target[k] - b[k]
-        sol = solver(h=h, g=np.zeros(n_muscles + n_coords),
-                     a=np.hstack([a_map[k], np.eye(n_coords)]), lba=rhs, uba=rhs,
-                     lbx=lbx, ubx=ubx)
-        x[k] = np.asarray(sol["x"]).ravel()
+    # qpOASES prints its copyright notice to the C-level console even at printLevel none
+    with console_to(os.devnull):
+        solver = ca.conic("so_qp", "qpoases",
+                          {"h": ca.DM(h).sparsity(),
+                           "a": ca.DM(np.ones((n_coords, n_muscles + n_coords))).sparsity()},
+                          {"printLevel": "none", "error_on_fail": True})
+        for k in range(n_frames):
+            rhs = target[k] - b[k]
+            sol = solver(h=h, g=np.zeros(n_muscles + n_coords),
+                         a=np.hstack([a_map[k], np.eye(n_coords)]), lba=rhs, uba=rhs,
+                         lbx=lbx, ubx=ubx)
+            x[k] = np.asarray(sol["x"]).ravel()
     return x[:, :n_muscles], x[:, n_muscles:]
 
 

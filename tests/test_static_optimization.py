@@ -511,3 +511,18 @@ def test_energy_so_bad_input(energy_cycle):
                                       initial=np.zeros((2, 2)))
     with pytest.raises(DataError, match="regularization"):
         so.energy_static_optimization(*data, calibrated, mp, "U10", COORDS, regularization=-1)
+
+
+def test_qpoases_prints_nothing_to_the_console():
+    """qpOASES writes its copyright notice to the C-level console once per process (a
+    notebook shows it as output): a fresh process must print nothing."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np; from nmsm import static_optimization as so; "
+            "act, res = so.solve_with_qpoases(np.array([[[1.0, 2.0]]]), np.zeros((1, 1)), "
+            "np.array([[1.5]])); print('moment', round(float(act[0] @ [1.0, 2.0] + res[0, 0]), 6))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True)
+    assert proc.stdout.strip() == "moment 1.5", proc.stdout
+    assert "qpOASES" not in proc.stderr
