@@ -45,7 +45,9 @@ def test_metabolics_with_energy_static_optimization_resumes_after_a_kill(tmp_pat
     resumed = [line for line in out.splitlines() if "resuming from the checkpoint" in line]
     assert resumed, f"no resume after the kill at +{delay:.2f} s:\n{out[-2000:]}"
     done, total = map(int, resumed[0].split("after ")[1].split(" frame")[0].split(" of "))
-    assert 0 < done < total and done % 10 == 0, resumed   # 3 starts x frames, every 10
+    # 3 starts x 101 frames; a start checkpoints every 10 of its frames and when it ends
+    assert total == 3 * 101 and 0 < done < total, resumed
+    assert (done % 101) % 10 == 0, resumed
     assert "taking over the lock" in (tmp_path / "run" / "log.txt").read_text()
     # the frames are independent: the resumed run repeats the uninterrupted one's solves
     assert assert_same_results(tmp_path / "reference", tmp_path / "run", 1e-9, 1e-12) == 2
