@@ -6,28 +6,44 @@ Imports neither casadi nor opensim, so both the nmsm process and the OpenSim wor
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import re
 import sys
 
 
+def _flush_c_stdio():
+    """Flush the C library's stdio buffers (``fflush(NULL)``). When fd 1 is not a terminal
+    (a Jupyter kernel's, a pipe), C's stdout is block-buffered: without this flush, text a
+    solver printed inside the redirect would leave the buffer only after fd 1 is restored."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):   # no C library handle (e.g. Windows)
+        pass
+
+
 @contextlib.contextmanager
 def console_to(path, working_folder=None):
-    """Send file descriptor 1 (C-level stdout, which IPOPT and OpenSim write to, and
-    Python's ``sys.stdout``) to ``path`` (overwritten) for the ``with`` block; optionally
-    work in ``working_folder`` meanwhile (Moco writes its stop file into the working
-    folder). Both are restored on leaving, also on an exception."""
+    """Send file descriptor 1 (C-level stdout, which IPOPT and OpenSim write to) and
+    Python's ``sys.stdout`` (which CasADi's solver plugins such as qpOASES print through; in
+    a Jupyter kernel it is not fd 1) to ``path`` (overwritten, line-buffered so the two
+    streams interleave by whole lines) for the ``with`` block; optionally work in
+    ``working_folder`` meanwhile (Moco writes its stop file into the working folder). All
+    are restored on leaving, also on an exception."""
     sys.stdout.flush()
+    _flush_c_stdio()
     saved, cwd = os.dup(1), os.getcwd()
     try:
-        with open(path, "w") as f:
+        with open(path, "w", buffering=1) as f:
             os.dup2(f.fileno(), 1)
             if working_folder is not None:
                 os.chdir(working_folder)
             try:
-                yield
+                with contextlib.redirect_stdout(f):
+                    yield
             finally:
-                sys.stdout.flush()
+                f.flush()
+                _flush_c_stdio()
                 os.dup2(saved, 1)
                 os.chdir(cwd)
     finally:

@@ -67,3 +67,22 @@ def test_ipopt_iterations_reads_the_iteration_lines(tmp_path):
     assert rows[2]["lg_mu"] == -1.0
     log.write_text("no iterations printed at print level 0\n")
     assert ipopt_iterations(log) == []
+
+
+def test_python_stdout_lands_in_the_file_by_whole_lines(tmp_path, monkeypatch):
+    """CasADi's plugins print through ``sys.stdout``, which in a Jupyter kernel is not fd 1:
+    it is redirected too, and line buffering keeps C and Python lines whole and in order."""
+    import io
+    import sys
+
+    kernel_stdout = io.StringIO()              # a kernel's stdout: not file descriptor 1
+    monkeypatch.setattr(sys, "stdout", kernel_stdout)
+    log = tmp_path / "plugin.log"
+    with console_to(log):
+        print("qpOASES notice")
+        os.write(1, b"C line\n")
+        print("python line")
+    assert sys.stdout is kernel_stdout
+    print("after")
+    assert log.read_text() == "qpOASES notice\nC line\npython line\n"
+    assert kernel_stdout.getvalue() == "after\n"

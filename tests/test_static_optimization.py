@@ -526,3 +526,20 @@ def test_qpoases_prints_nothing_to_the_console():
                           check=True)
     assert proc.stdout.strip() == "moment 1.5", proc.stdout
     assert "qpOASES" not in proc.stderr
+
+
+def test_qpoases_prints_nothing_in_a_notebook_kernel():
+    """In a Jupyter kernel ``sys.stdout`` is not fd 1, and CasADi's plugins print through
+    ``sys.stdout``: a chapter's cell that calls qpOASES twice shows only its own output."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    code = ("import numpy as np\nfrom nmsm import static_optimization as so\n"
+            "for _ in range(2):\n"
+            "    act, res = so.solve_with_qpoases(np.array([[[1.0, 2.0]]]), np.zeros((1, 1)),"
+            " np.array([[1.5]]))\n"
+            "print('moment', round(float(act[0] @ [1.0, 2.0] + res[0, 0]), 6))")
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code),
+                                         nbformat.v4.new_code_cell("print('next cell')")])
+    nbclient.NotebookClient(nb, timeout=300, kernel_name="python3").execute()
+    text = "".join(o.get("text", "") for c in nb.cells for o in c.outputs)
+    assert text == "moment 1.5\nnext cell\n", text
