@@ -1,10 +1,18 @@
-"""Benchmark of the Grand Challenge's scoring machinery (nmsm.batch under nmsm.challenge):
-N entries, each a fixed CPU-bound workload standing in for one evaluation, run one after
-another and on a 2-worker LocalCluster; the reference is the same workload run in this
-process, measured in the same run. Also: reading and scoring one submission, and the
+"""Benchmark of the Grand Challenge.
+
+Part 1, the real subject (the shipped challenge subject and its three entries): wall time
+of the subject's set-up (the impaired tracking, shared by every entry), of one evaluation
+(one gait prediction in this process: the reference), and of scoring the N shipped entries
+plus the baseline one after another (``scheduler="serial"``) and on a 2-worker
+LocalCluster, with the ratios and whether both runs give the same scores.
+
+Part 2, the scoring machinery (nmsm.batch under nmsm.challenge): N entries, each a fixed
+CPU-bound workload standing in for one evaluation, serial and on a 2-worker LocalCluster
+against the same workload run in this process; reading and scoring one submission; the
 start of a LocalCluster with process and thread workers.
 
-Run: ``python bench/challenge.py [N]`` (about a minute on 2 cores, N = 6).
+Run: ``python bench/challenge.py [N] [--machinery]`` (part 1 about 10 minutes on 2 cores,
+part 2 about a minute with N = 6; ``--machinery`` runs part 2 only).
 """
 import os
 import sys
@@ -43,13 +51,67 @@ def entry(folder, repeats):
     return {"value": value}
 
 
-def main(n=6):
-    loop = time.perf_counter()
+def calibration_loop() -> float:
+    """The project's calibration loop (about 1 s on a fast machine, 4 s on a slow one)."""
+    t0 = time.perf_counter()
     s = 0
     for i in range(10 ** 7):
         s += i * i
-    loop = time.perf_counter() - loop
-    print(f"calibration loop: {loop:.2f} s")
+    return time.perf_counter() - t0
+
+
+def real_subject():
+    """Part 1: the shipped subject, one evaluation, the shipped entries serial vs cluster."""
+    import shutil
+
+    from nmsm.challenge import prediction
+    from nmsm.challenge.evaluate import score_submissions
+    from nmsm.challenge.submission import read_submission
+    from nmsm.challenge.subject import subject_folder
+
+    print(f"calibration loop: {calibration_loop():.2f} s")
+    entries = subject_folder() / "entries"
+    names = sorted(p.stem for p in entries.glob("*.toml"))
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        cache = folder / "cache"
+        os.environ["NMSM_CACHE_DIR"] = str(cache)   # the entries' processes share the set-up
+        t0 = time.perf_counter()
+        prediction.prediction_setup(cache_folder=cache)
+        t_setup = time.perf_counter() - t0
+        print(f"subject set-up (impaired tracking, cached for every entry): {t_setup:.1f} s")
+        sub = read_submission(entries / "exoskeleton.toml")
+        (folder / "one").mkdir()
+        t0 = time.perf_counter()
+        one = prediction.predict(folder / "one", sub.as_dict())
+        t_ref = time.perf_counter() - t0
+        print(f"one evaluation in this process (exoskeleton entry, reference): {t_ref:.1f} s; "
+              f"{one['message']}")
+        runs, seconds = {}, {}
+        for label, options in (("serial", dict(scheduler="serial")),
+                               ("cluster", dict(n_workers=2))):
+            t0 = time.perf_counter()
+            runs[label] = score_submissions(entries, folder / label, show_progress=False,
+                                            **options)
+            seconds[label] = time.perf_counter() - t0
+            shutil.rmtree(folder / label)
+        n = len(names) + 1
+        scores = {label: dict(zip(board.table.file, board.table.score))
+                  for label, board in runs.items()}
+        same = all(abs(scores["serial"][k] - scores["cluster"][k]) < 1e-6
+                   for k in scores["serial"])
+        print(f"{len(names)} entries ({', '.join(names)}) + baseline = {n} predictions serial: "
+              f"{seconds['serial']:.1f} s = {seconds['serial'] / (n * t_ref):.2f} x {n} "
+              f"reference evaluations")
+        print(f"the same on a 2-worker LocalCluster: {seconds['cluster']:.1f} s = "
+              f"{seconds['cluster'] / seconds['serial']:.2f} x serial; same scores (1e-6): "
+              f"{same}")
+        print("scores: " + ", ".join(f"{k} {v:+.2f}" for k, v in scores["serial"].items()))
+    print(f"calibration loop: {calibration_loop():.2f} s")
+
+
+def main(n=6):
+    print(f"calibration loop: {calibration_loop():.2f} s")
 
     t0 = time.perf_counter()
     for _ in range(100):
@@ -105,4 +167,7 @@ def main(n=6):
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 6)
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    if "--machinery" not in sys.argv:
+        real_subject()
+    main(int(args[0]) if args else 6)

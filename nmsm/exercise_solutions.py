@@ -1,4 +1,4 @@
-"""The course's exercises (chapters 1-9) and their reference solutions.
+"""The course's exercises (chapters 1-10) and their reference solutions.
 
 Each reference solution is a function of no arguments that computes the answer with the
 library on the sample subject (``nmsm.datasets.uf_subject_3``); it returns the answer, or
@@ -487,6 +487,82 @@ def ch9_largest_flexor():
     return {"expected": max(values, key=values.get), "values": values, "alternatives": {}}
 
 
+# ------------------------------------------------------------------ chapter 10
+@functools.lru_cache(maxsize=None)
+def _challenge_body_mass():
+    """Body mass (kg) of the challenge subject's model (the sample gait's)."""
+    from nmsm import ocp
+    from nmsm.model import Model
+
+    return float(Model.load(ocp.load_sample_gait_data()[0]).mass)
+
+
+def _shipped_entry(name):
+    from nmsm.challenge import read_submission
+    from nmsm.challenge.subject import subject_folder
+
+    return read_submission(subject_folder() / "entries" / f"{name}.toml")
+
+
+def ch10_torque_between_nodes():
+    """The shipped exoskeleton entry's plantarflexion torque (N m) at 45 % of the cycle
+    for the challenge subject (nodes in N m/kg at phases k / n, linear in between)."""
+    from nmsm.challenge import intervention
+
+    exo = _shipped_entry("exoskeleton").exoskeleton
+    mass = _challenge_body_mass()
+    torque = float(intervention.exoskeleton_torque(exo, np.array([0.45]), mass)[0])
+    nodes = np.asarray(exo.torque_per_kg, float)
+    before = int(0.45 * len(nodes))           # the nodes at phases k / n around 45 %
+    return {"expected": torque,
+            "alternatives": {"per kg": torque / mass,
+                             "node before": float(nodes[before] * mass),
+                             "node after": float(nodes[(before + 1) % len(nodes)] * mass)}}
+
+
+def ch10_cost_penalty():
+    """The points the shipped exoskeleton entry loses for its higher cost of transport
+    (the leaderboard of the shipped entries)."""
+    import pandas as pd
+
+    from nmsm.challenge import score as scoring
+    from nmsm.challenge.subject import subject_folder
+
+    board = pd.read_csv(subject_folder() / "leaderboard_v1.csv", index_col="file")
+    change = board.at["exoskeleton.toml", "cost_of_transport"] / \
+        board.at["none.toml", "cost_of_transport"] - 1.0
+    penalty = 100.0 * scoring.COT_WEIGHT * max(0.0, change)
+    return {"expected": penalty,
+            "alternatives": {"no weight": 100.0 * max(0.0, change),
+                             "fraction": scoring.COT_WEIGHT * max(0.0, change)}}
+
+
+REJECTION_CANDIDATES = {
+    "a": "[exoskeleton]\ntorque_per_kg = [0.0, 0.05, 0.25, 0.05]\n",
+    "b": "[[fes]]\nmuscle = \"soleus_r\"\namplitude = 0.35\nwindows = [[30.0, 55.0]]\n",
+    "c": "[[strength_training]]\nmuscle = \"gasmed_r\"\nincrease = 0.2\n",
+}
+
+
+def ch10_rejected_submission():
+    """Which of the three interventions (:data:`REJECTION_CANDIDATES`, each under the
+    same header) does the scorer reject? Values: the number of problems it lists."""
+    from nmsm.challenge import SubmissionError, parse_submission
+
+    header = 'challenge_version = 1\nteam = "t"\ncontact = "t@example.org"\n\n'
+    values = {}
+    for key, body in REJECTION_CANDIDATES.items():
+        try:
+            parse_submission(header + body)
+            values[key] = 0
+        except SubmissionError as exc:
+            values[key] = len(exc.problems)
+    rejected = [k for k, v in values.items() if v]
+    if len(rejected) != 1:
+        raise AssertionError(f"exactly one candidate must be rejected: {values}")
+    return {"expected": rejected[0], "values": values, "alternatives": {}}
+
+
 # ------------------------------------------------------------------ the catalog
 _MM = scaled("metres", 0.001, "this looks like metres: the answer is asked in millimetres")
 _MS = scaled("seconds", 0.001, "this looks like seconds: the answer is asked in milliseconds")
@@ -635,4 +711,24 @@ EXERCISES = (
              ch9_largest_flexor, unit="N", options={
                  "a": "rectus femoris (recfem_r)", "b": "adductor longus (addlong_r)",
                  "c": "psoas at 150 % (psoas_r)"}),
+    Exercise("ch10.torque-between-nodes", 10, "Assistance between two nodes", "number",
+             ch10_torque_between_nodes, unit="N m", rtol=0.005, mistakes=(
+                 Mistake("per kg", "that is N m per kg: multiply by the body mass",
+                         alternative="per kg"),
+                 Mistake("node before", "that is the node before 45 %: between nodes the "
+                         "profile is linear", alternative="node before"),
+                 Mistake("node after", "that is the node after 45 %: between nodes the "
+                         "profile is linear", alternative="node after"),
+                 sign_flipped("give the plantarflexion torque, positive"))),
+    Exercise("ch10.cost-penalty", 10, "The price of a costlier gait", "number",
+             ch10_cost_penalty, unit="points", rtol=0.01, mistakes=(
+                 Mistake("no weight", "that is the cost increase in %: each per cent costs "
+                         "COT_WEIGHT points", alternative="no weight"),
+                 Mistake("fraction", "that is a fraction: the score is in points (100 = "
+                         "symmetry restored)", alternative="fraction"))),
+    Exercise("ch10.rejected-submission", 10, "Which submission is rejected?", "choice",
+             ch10_rejected_submission, unit="problems", options={
+                 "a": "an exoskeleton peaking at 0.25 N m/kg",
+                 "b": "soleus FES at amplitude 0.35 from 30 to 55 %",
+                 "c": "gastrocnemius strength training, +20 %"}),
 )

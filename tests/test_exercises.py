@@ -28,7 +28,7 @@ def fresh(tmp_path_factory):
 
 
 def test_the_course_has_enough_exercises_in_every_chapter():
-    per_chapter = {c: len(exercises.exercise_ids(c)) for c in range(1, 10)}
+    per_chapter = {c: len(exercises.exercise_ids(c)) for c in range(1, 11)}
     assert all(2 <= n <= 4 for n in per_chapter.values()), per_chapter
     assert len(IDS) >= 25
     kinds = {CATALOG[i].kind for i in IDS}
@@ -185,7 +185,8 @@ def _tags(cell):
     return cell.get("metadata", {}).get("tags", [])
 
 
-CHAPTERS = sorted((ROOT / "notebooks").glob("0[1-9]_*.ipynb"))
+CHAPTERS = sorted([*(ROOT / "notebooks").glob("0[1-9]_*.ipynb"),
+                   *(ROOT / "notebooks").glob("1[0-9]_*.ipynb")])
 
 
 @pytest.mark.parametrize("path", CHAPTERS, ids=lambda p: p.stem)
@@ -265,3 +266,13 @@ def test_the_objectives_come_from_the_chapters():
     assert table.groupby("chapter").size().between(3, 5).all()
     assert len(w.exercise_table()) == len(IDS)
     assert w.glossary().symbol.str.startswith("$").all()
+
+
+def test_the_rejection_candidates_are_the_ones_the_chapter_shows():
+    """Exercise 10.3's text shows the three interventions the reference solution parses."""
+    from nmsm.exercise_solutions import REJECTION_CANDIDATES
+
+    cells = _cells(ROOT / "notebooks" / "10_grand_challenge.ipynb")
+    text = next("".join(c["source"]) for c in cells if "### Exercise 10.3" in "".join(c["source"]))
+    for letter, body in REJECTION_CANDIDATES.items():
+        assert f"({letter}) " in text and f"```toml\n{body}```" in text, letter
