@@ -24,6 +24,7 @@
     nmsm lab [DIR] [--check]          open the chapters live in JupyterLab (--check: test the set-up)
     nmsm exercises --list | --regenerate | --student DIR   the course's exercises
     nmsm challenge template|check|evaluate|score ...        the Grand Challenge kit
+    nmsm sarcoma-sweep DIR [--strengths S1,S2] ...  the sarcoma study's psoas sweep on dask
     nmsm doctor [--data DIR]          check the installation (versions, OpenSim worker, IPOPT, sample data)
 
 Every command answers --help.
@@ -63,6 +64,7 @@ COMMANDS = {
     "lab": "nmsm.lab:cli_main",
     "exercises": "nmsm.exercises:cli_main",
     "challenge": "nmsm.challenge.cli:cli_main",
+    "sarcoma-sweep": "nmsm.sarcoma_sweep:cli_main",
     "doctor": "nmsm.doctor:cli_main",
 }
 

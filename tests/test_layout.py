@@ -244,7 +244,8 @@ LAYERS = (
      "metabolics_phase", "ocp"),
     ("samples",),
     ("contralateral", "trunk_muscles", "trunk_synergies"),
-    ("sarcoma", "metabolic_comparison", "viewer", "viewer_scene", "viewer_meshes", "cli",
+    ("sarcoma", "sarcoma_sweep", "metabolic_comparison", "viewer", "viewer_scene",
+     "viewer_meshes", "cli",
      "ocp.settings", "book", "challenge", "exercise_checks", "exercise_solutions", "exercises",
      "lab", "workshop", "workflow", "convert", "doctor", "book_check"),
 )
