@@ -20,7 +20,7 @@ strength, and ``sweep.csv`` in the results folder. Units: strengths as fractions
 pre-surgery psoas (1.0 = 100 %), SI otherwise.
 
 Command: ``nmsm sarcoma-sweep RESULTS_DIR [--strengths 0,0.5,1] [--setup MODULE:FUNCTION]
-[--scheduler ADDRESS|serial] [--workers N] [--time-limit S]`` (default: the fine sweep
+[--mesh-intervals N] [--scheduler ADDRESS|serial] [--workers N] [--time-limit S]`` (default: the fine sweep
 :data:`FINE_STRENGTHS` of :data:`DEFAULT_SETUP` on a 2-worker LocalCluster).
 """
 from __future__ import annotations
@@ -125,14 +125,16 @@ def task_name(psoas_strength: float) -> str:
     return f"psoas_{round(100 * float(psoas_strength)):03d}"
 
 
-def sweep_case(folder, setup: str, psoas_strength: float, resected=None) -> dict:
+def sweep_case(folder, setup: str, psoas_strength: float, resected=None,
+               setup_options=None) -> dict:
     """One batch task: the post-surgery design at ``psoas_strength`` (results in
-    ``folder``) and its outcomes, or ``converged`` False with the solver's message."""
+    ``folder``) and its outcomes, or ``converged`` False with the solver's message;
+    ``setup_options``: keyword arguments of the set-up function (e.g. ``mesh_intervals``)."""
     from . import ocp, sarcoma
     from .errors import SolverError
 
     folder = Path(folder)
-    s = load_setup(setup)(cache_dir() or folder.parent / "_setup")
+    s = load_setup(setup)(cache_dir() or folder.parent / "_setup", **(setup_options or {}))
     try:
         result = ocp.design(s.model, s.data, s.reference, muscles=s.muscles,
                             strength=sarcoma.surgery_scales(psoas_strength, resected),
@@ -158,10 +160,12 @@ class SweepResult:
 
 
 def run_sweep(results_dir, strengths=FINE_STRENGTHS, setup: str = DEFAULT_SETUP, *,
-              resected=None, scheduler=None, n_workers=2, client=None, time_limit=None,
-              show_progress=True) -> SweepResult:
+              setup_options=None, resected=None, scheduler=None, n_workers=2, client=None,
+              time_limit=None, show_progress=True) -> SweepResult:
     """Every psoas strength of ``strengths`` as one batch task (see the module docstring);
-    writes ``sweep.csv`` (the table) into ``results_dir``."""
+    ``setup_options`` (JSON-able keyword arguments of the set-up function, e.g.
+    ``{"mesh_intervals": 40}``) and ``resected`` (muscle names; default the study's) are
+    the same for every case; writes ``sweep.csv`` (the table) into ``results_dir``."""
     strengths = [float(v) for v in strengths]
     bad = [v for v in strengths if not (math.isfinite(v) and v >= 0)]
     if bad or not strengths:
@@ -172,7 +176,8 @@ def run_sweep(results_dir, strengths=FINE_STRENGTHS, setup: str = DEFAULT_SETUP,
         raise SettingsError(f"psoas strengths closer than 0.5 % share a folder: {strengths}")
     load_setup(setup)                                   # fail before any work
     tasks = {task_name(v): dict(setup=setup, psoas_strength=v,
-                                resected=None if resected is None else list(resected))
+                                resected=None if resected is None else list(resected),
+                                setup_options=dict(setup_options or {}))
              for v in strengths}
     run = batch.run_batch(sweep_case, tasks, results_dir, scheduler=scheduler,
                           n_workers=n_workers, client=client, time_limit=time_limit,
@@ -194,7 +199,8 @@ def run_sweep(results_dir, strengths=FINE_STRENGTHS, setup: str = DEFAULT_SETUP,
 
 
 USAGE = ("usage: nmsm sarcoma-sweep RESULTS_DIR [--strengths S1,S2,...] [--setup "
-         "MODULE:FUNCTION] [--scheduler ADDRESS|serial] [--workers N] [--time-limit S]")
+         "MODULE:FUNCTION] [--mesh-intervals N] [--scheduler ADDRESS|serial] [--workers N] "
+         "[--time-limit S]")
 
 
 def _strengths(text: str) -> list:
@@ -217,6 +223,7 @@ def cli_main(argv) -> int:
     parser.add_argument("--scheduler", default=None)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--time-limit", type=float, default=None)
+    parser.add_argument("--mesh-intervals", type=int, default=None)
     try:
         args = parser.parse_args(list(argv))
     except SystemExit as exc:
@@ -226,8 +233,10 @@ def cli_main(argv) -> int:
     if args.workers < 1:
         raise NmsmError(f"nmsm sarcoma-sweep: --workers must be at least 1 (got {args.workers})")
     strengths = FINE_STRENGTHS if args.strengths is None else _strengths(args.strengths)
-    sweep = run_sweep(args.results_dir, strengths, args.setup, scheduler=args.scheduler,
-                      n_workers=args.workers, time_limit=args.time_limit)
+    options = {} if args.mesh_intervals is None else {"mesh_intervals": args.mesh_intervals}
+    sweep = run_sweep(args.results_dir, strengths, args.setup, setup_options=options,
+                      scheduler=args.scheduler, n_workers=args.workers,
+                      time_limit=args.time_limit)
     with pd.option_context("display.width", 160, "display.max_columns", 12):
         print(sweep.table)
     for strength, reason in sweep.failed.items():

@@ -18,10 +18,11 @@ def outcomes(result, muscles, body_mass):
         (result.coordinates[:, 3] ** 2).mean() ** 0.5))
 
 
-def planar_setup(cache_folder=None) -> SweepSetup:
+def planar_setup(cache_folder=None, mesh_intervals=6) -> SweepSetup:
     data, _ = synthetic_cycle(n=21)
     act, _ = knee_actuation()
-    reference = cached("toy_sarcoma_reference", {}, lambda: ocp.track(
-        PLANAR, data, mesh_intervals=6, contact_threshold=1.0, muscles=act,
-        show_progress=False), folder=cache_folder)
+    reference = cached("toy_sarcoma_reference", {"mesh_intervals": mesh_intervals},
+                       lambda: ocp.track(PLANAR, data, mesh_intervals=mesh_intervals,
+                                         contact_threshold=1.0, muscles=act,
+                                         show_progress=False), folder=cache_folder)
     return SweepSetup(PLANAR, data, reference, act, 70.0, {}, outcome_function=outcomes)

@@ -71,6 +71,19 @@ def test_a_two_worker_local_cluster_gives_the_serial_results(serial):
     assert set(cluster.failed) == {0.25}
 
 
+def test_setup_options_reach_every_case(serial, tmp_path):
+    """``setup_options`` (here the mesh) go to the set-up in each task: the case equals
+    the in-process design on the pre-surgery tracking at that mesh."""
+    _, coarse = serial
+    fine = S.run_sweep(tmp_path / "fine", (1.0,), SETUP, setup_options={"mesh_intervals": 8},
+                       scheduler="serial", show_progress=False)
+    direct = S.sweep_case(tmp_path / "direct", SETUP, 1.0, setup_options={"mesh_intervals": 8})
+    assert direct["outcomes"]["knee_rms"] == pytest.approx(fine.table.at[1.0, "knee_rms"],
+                                                           rel=1e-9)
+    assert fine.table.at[1.0, "knee_rms"] != pytest.approx(coarse.table.at[1.0, "knee_rms"],
+                                                           rel=1e-9)
+
+
 def test_bad_sweeps_are_refused_before_any_work(tmp_path):
     with pytest.raises(SettingsError, match=r"finite and >= 0.*\[-0.5\]"):
         S.run_sweep(tmp_path, (0.0, -0.5), SETUP, scheduler="serial")
