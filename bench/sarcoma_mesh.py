@@ -1,0 +1,109 @@
+"""Mesh convergence of the sarcoma study (chapter 9's modeled-contact study): every case
+(psoas 0 / 50 / 100 / 150 %) and the pre-surgery tracking at two collocation meshes, each
+run as a sweep (nmsm.sarcoma_sweep, one after another), and per outcome whether the two
+meshes agree within its tolerance (:data:`TOLERANCES`). The gait events are taken at the
+study's threshold and at 20 N, so a swing-phase scuff (a short vertical-force blip) that
+the threshold hides shows up as a difference. Writes bench/measured/sarcoma_mesh.json,
+which chapter 9 reads.
+
+Run: ``python bench/sarcoma_mesh.py [--meshes 25,50] [--results DIR]`` (DIR keeps the
+cases: a rerun resumes; about 40 minutes on 2 cores).
+"""
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+from nmsm import ocp, sarcoma, sarcoma_sweep as S  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "measured" / "sarcoma_mesh.json"
+#: outcome: (relative tolerance, absolute tolerance) for "the meshes agree"
+TOLERANCES = {"stride_time": (0.01, 0.0), "stride_length": (0.01, 0.0),
+              "cadence": (0.01, 0.0), "stance_width": (0.0, 0.005),
+              "spatial_symmetry": (0.0, 0.005), "temporal_symmetry": (0.0, 0.005),
+              "metabolic_cost": (0.02, 0.0), "cost_of_transport": (0.02, 0.0),
+              "peak_activation_psoas_r": (0.0, 0.02)}
+
+
+def calibration_loop() -> float:
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(10 ** 7):
+        s += i * i
+    return time.perf_counter() - t0
+
+
+def agree(a, b, rtol, atol) -> bool:
+    return abs(a - b) <= atol + rtol * max(abs(a), abs(b))
+
+
+def main(meshes, results):
+    loops = [calibration_loop()]
+    print(f"calibration loop: {loops[0]:.2f} s")
+    os.environ.setdefault("NMSM_CACHE_DIR", str(results / "cache"))
+    out = dict(meshes=list(meshes), strengths=list(sarcoma.PSOAS_STRENGTHS),
+               tolerances=TOLERANCES, outcomes={}, events_20N={}, seconds={}, failed={},
+               solver={})
+    for mesh in meshes:
+        t0 = time.perf_counter()
+        setup = S.contact_setup(mesh_intervals=mesh)
+        t_setup = time.perf_counter() - t0
+        pre = setup.outcomes(setup.reference, setup.muscles)
+        t0 = time.perf_counter()
+        sweep = S.run_sweep(results / f"mesh_{mesh}", sarcoma.PSOAS_STRENGTHS,
+                            setup_options={"mesh_intervals": mesh}, scheduler="serial",
+                            show_progress=False)
+        t_sweep = time.perf_counter() - t0
+        rows = {"pre-surgery": pre, **{f"psoas {100 * s:.0f} %": row for s, row in
+                                       sweep.table.to_dict(orient="index").items()}}
+        low = {"pre-surgery": sarcoma.outcomes(setup.reference, setup.muscles,
+                                               setup.body_mass, threshold=20.0)}
+        for s in sweep.table.index:
+            result = ocp.load_result(results / f"mesh_{mesh}" / S.task_name(s) / "design")
+            low[f"psoas {100 * s:.0f} %"] = sarcoma.outcomes(
+                result, sarcoma.post_surgery_actuation(setup.muscles, s), setup.body_mass,
+                threshold=20.0)
+        out["outcomes"][str(mesh)] = {k: {c: float(v[c]) for c in TOLERANCES} for k, v in
+                                      rows.items()}
+        out["events_20N"][str(mesh)] = {k: {c: float(v[c]) for c in TOLERANCES} for k, v in
+                                        low.items()}
+        out["seconds"][str(mesh)] = dict(setup=t_setup, sweep=t_sweep)
+        out["failed"][str(mesh)] = {str(k): v for k, v in sweep.failed.items()}
+        out["solver"][str(mesh)] = {
+            "pre-surgery": dict(status=setup.reference.solver["status"],
+                                iterations=int(setup.reference.solver["iterations"])),
+            **{f"psoas {100 * s:.0f} %": dict(iterations=int(r["iterations"]),
+                                              max_constraint_violation=float(
+                                                  r["max_constraint_violation"]))
+               for s, r in sweep.table.to_dict(orient="index").items()}}
+        print(f"mesh {mesh}: set-up {t_setup:.0f} s, {len(sweep.table)} cases {t_sweep:.0f} s, "
+              f"failed: {sweep.failed or 'none'}")
+    a, b = (out["outcomes"][str(m)] for m in meshes[:2])
+    verdict = {}
+    for case in a:
+        if case not in b:
+            continue
+        verdict[case] = {c: agree(a[case][c], b[case][c], *TOLERANCES[c]) for c in TOLERANCES}
+    out["agree"] = verdict
+    for case, row in verdict.items():
+        bad = [c for c, ok in row.items() if not ok]
+        print(f"{case}: " + ("all outcomes agree" if not bad else "differ: " + ", ".join(
+            f"{c} {a[case][c]:.4g} vs {b[case][c]:.4g}" for c in bad)))
+    loops.append(calibration_loop())
+    out["calibration_loop_seconds"] = loops
+    print(f"calibration loop: {loops[-1]:.2f} s")
+    OUT.parent.mkdir(exist_ok=True)
+    OUT.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"written: {OUT}")
+
+
+if __name__ == "__main__":
+    args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+    chosen = [int(v) for v in args.get("--meshes", "25,50").split(",")]
+    folder = Path(args["--results"]) if "--results" in args else Path(tempfile.mkdtemp())
+    main(chosen, folder)
