@@ -81,12 +81,15 @@ def real_subject():
         t_setup = time.perf_counter() - t0
         print(f"subject set-up (impaired tracking, cached for every entry): {t_setup:.1f} s")
         sub = read_submission(entries / "exoskeleton.toml")
-        (folder / "one").mkdir()
-        t0 = time.perf_counter()
-        one = prediction.predict(folder / "one", sub.as_dict())
-        t_ref = time.perf_counter() - t0
-        print(f"one evaluation in this process (exoskeleton entry, reference): {t_ref:.1f} s; "
-              f"{one['message']}")
+        times = []
+        for k in range(2):    # the first also builds the model in this process
+            (folder / f"one_{k}").mkdir()
+            t0 = time.perf_counter()
+            one = prediction.predict(folder / f"one_{k}", sub.as_dict())
+            times.append(time.perf_counter() - t0)
+        t_ref = times[1]
+        print(f"one evaluation in this process (exoskeleton entry): first {times[0]:.1f} s, "
+              f"second {t_ref:.1f} s (the reference); {one['message']}")
         runs, seconds = {}, {}
         for label, options in (("serial", dict(scheduler="serial")),
                                ("cluster", dict(n_workers=2))):
