@@ -42,6 +42,21 @@ STATUSES = ("done", "failed", "timeout")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
+def load_function(name: str, what: str = "function"):
+    """The module-level function named ``"module:function"`` (a batch task's code is named,
+    never taken from the tasks' data); SettingsError naming ``what`` and ``name`` when it
+    is malformed or cannot be loaded."""
+    import importlib
+
+    module, _, function = str(name).partition(":")
+    if not module or not function:
+        raise SettingsError(f"{what} '{name}' must be 'module:function'")
+    try:
+        return getattr(importlib.import_module(module), function)
+    except (ImportError, AttributeError) as exc:
+        raise SettingsError(f"{what} '{name}' cannot be loaded ({exc})") from None
+
+
 @dataclass
 class TaskRecord:
     """One task's record (``task.json``): ``status`` in :data:`STATUSES`, ``message`` (why

@@ -26,7 +26,6 @@ Command: ``nmsm sarcoma-sweep RESULTS_DIR [--strengths 0,0.5,1] [--setup MODULE:
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,13 +110,7 @@ def contact_setup(cache_folder=None, mesh_intervals: int = 20) -> SweepSetup:
 def load_setup(name: str):
     """The set-up function named ``"module:function"``; SettingsError naming it when it
     cannot be loaded."""
-    module, _, function = str(name).partition(":")
-    if not module or not function:
-        raise SettingsError(f"sweep set-up '{name}' must be 'module:function'")
-    try:
-        return getattr(importlib.import_module(module), function)
-    except (ImportError, AttributeError) as exc:
-        raise SettingsError(f"sweep set-up '{name}' cannot be loaded ({exc})") from None
+    return batch.load_function(name, "sweep set-up")
 
 
 def task_name(psoas_strength: float) -> str:

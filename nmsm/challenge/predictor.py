@@ -3,10 +3,9 @@ batch task that runs it on one entry (kept light to import: each entry runs in a
 process). The contract is in :mod:`nmsm.challenge.evaluate`."""
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
-from ..errors import DataError, SettingsError
+from ..errors import DataError
 from .measures import MEASURES
 
 #: the official predictor (:func:`nmsm.challenge.prediction.predict`): the design problem
@@ -16,13 +15,9 @@ DEFAULT_PREDICTOR = "nmsm.challenge.prediction:predict"
 
 def load_predictor(name: str):
     """The function named ``"module:function"``; SettingsError naming it when absent."""
-    module, _, function = str(name).partition(":")
-    if not module or not function:
-        raise SettingsError(f"predictor '{name}' must be 'module:function'")
-    try:
-        return getattr(importlib.import_module(module), function)
-    except (ImportError, AttributeError) as exc:
-        raise SettingsError(f"predictor '{name}' cannot be loaded ({exc})") from None
+    from ..batch import load_function
+
+    return load_function(name, "predictor")
 
 
 def predict_entry(folder, predictor, intervention) -> dict:
