@@ -140,7 +140,7 @@ def sweep_case(folder, setup: str, psoas_strength: float, resected=None,
                max_constraint_violation=float(result.solver.get("max_constraint_violation",
                                                                 math.nan)))
     return dict(converged=True, message=f"IPOPT {result.solver['status']}",
-                outcomes={k: float(v) for k, v in row.items()})
+                outcomes={k: v if isinstance(v, str) else float(v) for k, v in row.items()})
 
 
 @dataclass

@@ -15,7 +15,7 @@ def outcomes(result, muscles, body_mass):
     if muscles.strength.get(PSOAS) == 0.25:
         raise RuntimeError("outcomes failed at 25 %")      # one failing case
     return dict(final_time=float(result.final_time), knee_rms=float(
-        (result.coordinates[:, 3] ** 2).mean() ** 0.5))
+        (result.coordinates[:, 3] ** 2).mean() ** 0.5), model="planar knee")
 
 
 def planar_setup(cache_folder=None, mesh_intervals=6) -> SweepSetup:

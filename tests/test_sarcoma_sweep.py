@@ -39,6 +39,7 @@ def test_each_case_equals_the_in_process_study(serial, tmp_path):
         expected = study.table.loc[f"psoas {100 * s:.0f} %"]
         for key in ("final_time", "knee_rms", "iterations"):
             assert sweep.table.at[s, key] == pytest.approx(expected[key], rel=1e-9), (s, key)
+    assert list(sweep.table["model"]) == ["planar knee"] * 2   # text outcomes kept as text
     # a weaker psoas changes the predicted gait (the cases are not copies of each other)
     assert abs(sweep.table.at[0.0, "knee_rms"] - sweep.table.at[1.0, "knee_rms"]) > 1e-6
 
@@ -49,7 +50,9 @@ def test_a_failing_case_is_recorded_and_the_others_are_scored(serial):
     assert sweep.failed[0.25].startswith("failed:") and "outcomes failed at 25 %" in \
         sweep.failed[0.25]
     table = pd.read_csv(folder / "serial" / "sweep.csv", index_col="psoas_strength")
-    np.testing.assert_allclose(table.to_numpy(float), sweep.table.to_numpy(float), rtol=1e-12)
+    numbers = ["final_time", "knee_rms", "iterations"]
+    np.testing.assert_allclose(table[numbers].to_numpy(float),
+                               sweep.table[numbers].to_numpy(float), rtol=1e-12)
 
 
 def test_a_rerun_recomputes_only_unfinished_cases(serial):
