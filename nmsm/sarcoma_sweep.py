@@ -20,7 +20,8 @@ strength, and ``sweep.csv`` in the results folder. Units: strengths as fractions
 pre-surgery psoas (1.0 = 100 %), SI otherwise.
 
 Command: ``nmsm sarcoma-sweep RESULTS_DIR [--strengths 0,0.5,1] [--setup MODULE:FUNCTION]
-[--mesh-intervals N] [--scheduler ADDRESS|serial] [--workers N] [--time-limit S]`` (default: the fine sweep
+[--mesh-intervals N] [--scheduler ADDRESS|serial] [--workers N] [--time-limit S]
+[--retry-failed]`` (default: the fine sweep
 :data:`FINE_STRENGTHS` of :data:`DEFAULT_SETUP` on a 2-worker LocalCluster).
 """
 from __future__ import annotations
@@ -154,11 +155,13 @@ class SweepResult:
 
 def run_sweep(results_dir, strengths=FINE_STRENGTHS, setup: str = DEFAULT_SETUP, *,
               setup_options=None, resected=None, scheduler=None, n_workers=2, client=None,
-              time_limit=None, show_progress=True) -> SweepResult:
+              time_limit=None, retry_failed=False, show_progress=True) -> SweepResult:
     """Every psoas strength of ``strengths`` as one batch task (see the module docstring);
     ``setup_options`` (JSON-able keyword arguments of the set-up function, e.g.
     ``{"mesh_intervals": 40}``) and ``resected`` (muscle names; default the study's) are
-    the same for every case; writes ``sweep.csv`` (the table) into ``results_dir``."""
+    the same for every case; a case that failed or timed out in an earlier run into
+    ``results_dir`` is run again only with ``retry_failed``; writes ``sweep.csv`` (the
+    table) into ``results_dir``."""
     strengths = [float(v) for v in strengths]
     bad = [v for v in strengths if not (math.isfinite(v) and v >= 0)]
     if bad or not strengths:
@@ -174,7 +177,7 @@ def run_sweep(results_dir, strengths=FINE_STRENGTHS, setup: str = DEFAULT_SETUP,
              for v in strengths}
     run = batch.run_batch(sweep_case, tasks, results_dir, scheduler=scheduler,
                           n_workers=n_workers, client=client, time_limit=time_limit,
-                          show_progress=show_progress)
+                          retry_failed=retry_failed, show_progress=show_progress)
     rows, failed = {}, {}
     for v in strengths:
         record = run.records[task_name(v)]
@@ -193,7 +196,7 @@ def run_sweep(results_dir, strengths=FINE_STRENGTHS, setup: str = DEFAULT_SETUP,
 
 USAGE = ("usage: nmsm sarcoma-sweep RESULTS_DIR [--strengths S1,S2,...] [--setup "
          "MODULE:FUNCTION] [--mesh-intervals N] [--scheduler ADDRESS|serial] [--workers N] "
-         "[--time-limit S]")
+         "[--time-limit S] [--retry-failed]")
 
 
 def _strengths(text: str) -> list:
@@ -217,6 +220,7 @@ def cli_main(argv) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--time-limit", type=float, default=None)
     parser.add_argument("--mesh-intervals", type=int, default=None)
+    parser.add_argument("--retry-failed", action="store_true")
     try:
         args = parser.parse_args(list(argv))
     except SystemExit as exc:
@@ -229,7 +233,7 @@ def cli_main(argv) -> int:
     options = {} if args.mesh_intervals is None else {"mesh_intervals": args.mesh_intervals}
     sweep = run_sweep(args.results_dir, strengths, args.setup, setup_options=options,
                       scheduler=args.scheduler, n_workers=args.workers,
-                      time_limit=args.time_limit)
+                      time_limit=args.time_limit, retry_failed=args.retry_failed)
     with pd.option_context("display.width", 160, "display.max_columns", 12):
         print(sweep.table)
     for strength, reason in sweep.failed.items():

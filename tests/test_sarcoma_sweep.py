@@ -64,6 +64,9 @@ def test_a_rerun_recomputes_only_unfinished_cases(serial):
                        show_progress=False)
     assert [n for n, r in more.records.items() if not r.reused] == ["psoas_050"]
     assert list(more.table.index) == [0.0, 1.0, 0.5]
+    retried = S.run_sweep(folder / "serial", STRENGTHS, SETUP, scheduler="serial",
+                          retry_failed=True, show_progress=False)
+    assert [n for n, r in retried.records.items() if not r.reused] == ["psoas_025"]
 
 
 def test_a_two_worker_local_cluster_gives_the_serial_results(serial):
