@@ -1,13 +1,14 @@
 """Mesh convergence of the sarcoma study (chapter 9's modeled-contact study): every case
-(psoas 0 / 50 / 100 / 150 %) and the pre-surgery tracking at two collocation meshes, each
-run as a sweep (nmsm.sarcoma_sweep, one after another), and per outcome whether the two
+(psoas 0 / 50 / 100 / 150 %) and the pre-surgery tracking at two or more collocation
+meshes, each run as a sweep (nmsm.sarcoma_sweep), and per outcome whether consecutive
 meshes agree within its tolerance (:data:`TOLERANCES`). The gait events are taken at the
 study's threshold and at 20 N, so a swing-phase scuff (a short vertical-force blip) that
 the threshold hides shows up as a difference. Writes bench/measured/sarcoma_mesh.json,
 which chapter 9 reads.
 
-Run: ``python bench/sarcoma_mesh.py [--meshes 25,50] [--results DIR]`` (DIR keeps the
-cases: a rerun resumes; about 40 minutes on 2 cores).
+Run: ``python bench/sarcoma_mesh.py [--meshes 25,50,100] [--workers N] [--results DIR]``
+(DIR keeps the cases: a rerun resumes; ``--workers``: cases at a time on a LocalCluster,
+default 1 = one after another; about an hour on 2 cores).
 """
 import json
 import os
@@ -42,7 +43,7 @@ def agree(a, b, rtol, atol) -> bool:
     return abs(a - b) <= atol + rtol * max(abs(a), abs(b))
 
 
-def main(meshes, results):
+def main(meshes, results, workers=1):
     loops = [calibration_loop()]
     print(f"calibration loop: {loops[0]:.2f} s")
     os.environ.setdefault("NMSM_CACHE_DIR", str(results / "cache"))
@@ -56,7 +57,8 @@ def main(meshes, results):
         pre = setup.outcomes(setup.reference, setup.muscles)
         t0 = time.perf_counter()
         sweep = S.run_sweep(results / f"mesh_{mesh}", sarcoma.PSOAS_STRENGTHS,
-                            setup_options={"mesh_intervals": mesh}, scheduler="serial",
+                            setup_options={"mesh_intervals": mesh},
+                            scheduler="serial" if workers == 1 else None, n_workers=workers,
                             show_progress=False)
         t_sweep = time.perf_counter() - t0
         rows = {"pre-surgery": pre, **{f"psoas {100 * s:.0f} %": row for s, row in
@@ -83,17 +85,16 @@ def main(meshes, results):
                for s, r in sweep.table.to_dict(orient="index").items()}}
         print(f"mesh {mesh}: set-up {t_setup:.0f} s, {len(sweep.table)} cases {t_sweep:.0f} s, "
               f"failed: {sweep.failed or 'none'}")
-    a, b = (out["outcomes"][str(m)] for m in meshes[:2])
-    verdict = {}
-    for case in a:
-        if case not in b:
-            continue
-        verdict[case] = {c: agree(a[case][c], b[case][c], *TOLERANCES[c]) for c in TOLERANCES}
-    out["agree"] = verdict
-    for case, row in verdict.items():
-        bad = [c for c, ok in row.items() if not ok]
-        print(f"{case}: " + ("all outcomes agree" if not bad else "differ: " + ", ".join(
-            f"{c} {a[case][c]:.4g} vs {b[case][c]:.4g}" for c in bad)))
+    out["agree"] = {}
+    for m1, m2 in zip(meshes[:-1], meshes[1:]):
+        a, b = out["outcomes"][str(m1)], out["outcomes"][str(m2)]
+        verdict = {case: {c: agree(a[case][c], b[case][c], *TOLERANCES[c]) for c in TOLERANCES}
+                   for case in a if case in b}
+        out["agree"][f"{m1}-{m2}"] = verdict
+        for case, row in verdict.items():
+            bad = [c for c, ok in row.items() if not ok]
+            print(f"{m1} vs {m2}, {case}: " + ("all outcomes agree" if not bad else "differ: "
+                  + ", ".join(f"{c} {a[case][c]:.4g} vs {b[case][c]:.4g}" for c in bad)))
     loops.append(calibration_loop())
     out["calibration_loop_seconds"] = loops
     print(f"calibration loop: {loops[-1]:.2f} s")
@@ -104,6 +105,6 @@ def main(meshes, results):
 
 if __name__ == "__main__":
     args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
-    chosen = [int(v) for v in args.get("--meshes", "25,50").split(",")]
+    chosen = [int(v) for v in args.get("--meshes", "25,50,100").split(",")]
     folder = Path(args["--results"]) if "--results" in args else Path(tempfile.mkdtemp())
-    main(chosen, folder)
+    main(chosen, folder, int(args.get("--workers", 1)))
