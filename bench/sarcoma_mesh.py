@@ -21,6 +21,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 from nmsm import ocp, sarcoma, sarcoma_sweep as S  # noqa: E402
+from nmsm.errors import DataError  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "measured" / "sarcoma_mesh.json"
 #: outcome: (relative tolerance, absolute tolerance) for "the meshes agree"
@@ -63,17 +64,23 @@ def main(meshes, results, workers=1):
         t_sweep = time.perf_counter() - t0
         rows = {"pre-surgery": pre, **{f"psoas {100 * s:.0f} %": row for s, row in
                                        sweep.table.to_dict(orient="index").items()}}
-        low = {"pre-surgery": sarcoma.outcomes(setup.reference, setup.muscles,
-                                               setup.body_mass, threshold=20.0)}
+        def low_threshold(result, muscles):
+            """The outcomes with events at 20 N, or the reason there are none (a scuff
+            can break the event sequence: e.g. no toe-off inside the cycle)."""
+            try:
+                v = sarcoma.outcomes(result, muscles, setup.body_mass, threshold=20.0)
+            except DataError as exc:
+                return {"error": str(exc)}
+            return {c: float(v[c]) for c in TOLERANCES}
+
+        low = {"pre-surgery": low_threshold(setup.reference, setup.muscles)}
         for s in sweep.table.index:
             result = ocp.load_result(results / f"mesh_{mesh}" / S.task_name(s) / "design")
-            low[f"psoas {100 * s:.0f} %"] = sarcoma.outcomes(
-                result, sarcoma.post_surgery_actuation(setup.muscles, s), setup.body_mass,
-                threshold=20.0)
+            low[f"psoas {100 * s:.0f} %"] = low_threshold(
+                result, sarcoma.post_surgery_actuation(setup.muscles, s))
         out["outcomes"][str(mesh)] = {k: {c: float(v[c]) for c in TOLERANCES} for k, v in
                                       rows.items()}
-        out["events_20N"][str(mesh)] = {k: {c: float(v[c]) for c in TOLERANCES} for k, v in
-                                        low.items()}
+        out["events_20N"][str(mesh)] = low
         out["seconds"][str(mesh)] = dict(setup=t_setup, sweep=t_sweep)
         out["failed"][str(mesh)] = {str(k): v for k, v in sweep.failed.items()}
         out["solver"][str(mesh)] = {
