@@ -245,7 +245,7 @@ LAYERS = (
     ("samples",),
     ("contralateral", "trunk_muscles", "trunk_synergies"),
     ("sarcoma", "sarcoma_sweep", "metabolic_comparison", "viewer", "viewer_scene",
-     "viewer_meshes", "cli",
+     "viewer_meshes", "cli", "sarcoma_actuation",
      "ocp.settings", "book", "challenge", "exercise_checks", "exercise_solutions", "exercises",
      "lab", "workshop", "workflow", "convert", "doctor", "book_check"),
 )
