@@ -2,17 +2,29 @@
 relative to the pre-surgery synergy-driven tracking of the same kind, measured in the same
 run, with free (tracked) ground reactions and with modeled foot contact (the GCP spring
 grids of both feet, quick stages); and the lower-back synergy estimate (right-leg MTP, left
-leg, six synergies per side) relative to the free-reaction tracking.
+leg, six synergies per side) relative to the free-reaction tracking; the pre-surgery
+tracking with both legs and the lower back synergy-driven (:mod:`nmsm.sarcoma_actuation`,
+modeled contact) relative to the right-leg modeled-contact tracking, with the calibration
+loop's time of the same run beside it.
 
-Run: ``python bench/sarcoma.py`` (about 5 minutes on 2 cores).
+Run: ``python bench/sarcoma.py`` (about 15 minutes on 2 cores).
 """
 import tempfile
 import time
 
-from nmsm import ocp, sarcoma, trunk_synergies
+from nmsm import mtp, ocp, sarcoma, sarcoma_actuation, trunk_synergies
+from nmsm.errors import SolverError
 from nmsm.model import Model
+from nmsm.muscle import MuscleParameters
 
 DESIGN = dict(synergy_activation_error=0.05, control_error=5.0, coordinate_error_deg=3.0)
+
+
+def calibration_loop():
+    """Seconds of the calibration loop (``s += i * i`` for 10**7 i; 1 s fast, 4 s slow)."""
+    t0 = time.perf_counter()
+    exec("s = 0\nfor i in range(10**7): s += i * i")
+    return time.perf_counter() - t0
 
 
 def study(label, model, data, control, body_mass, contact=None):
@@ -54,7 +66,7 @@ def main():
     print(f"surrogate + whole-leg MTP + NMF: {t_setup:.1f} s ({t_setup / t_free:.1f} x "
           "free-reaction tracking)")
     t0 = time.perf_counter()
-    trunk, _, _ = trunk_synergies.sample_trunk_synergies()
+    trunk, _, mtp_result = trunk_synergies.sample_trunk_synergies()
     t_trunk = time.perf_counter() - t0
     print(f"whole-leg MTP + left leg + lower-back synergies ({trunk.n_synergies} per side, "
           f"{trunk.info['restarts']} starts): {t_trunk:.1f} s ({t_trunk / t_free:.1f} x "
@@ -67,6 +79,28 @@ def main():
           "free-reaction tracking)")
     t_contact = study("modeled contact", model, data, control, body_mass, contact)
     print(f"modeled-contact tracking = {t_contact / t_free:.2f} x the free-reaction tracking")
+    t0 = time.perf_counter()
+    right = MuscleParameters.from_osim(model_path,
+                                       list(mtp.read_osim_groups(model_path)["right_leg"]))
+    full = sarcoma_actuation.full_body_control(trunk, mtp_result, right)
+    t_build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        _, report = sarcoma_actuation.pre_surgery_tracking(full, model, data, contact)
+    except SolverError as exc:
+        print(f"both legs + lower back synergy-driven tracking did not converge after "
+              f"{time.perf_counter() - t0:.1f} s ({exc}); calibration loop "
+              f"{calibration_loop():.2f} s")
+        return
+    loop = calibration_loop()
+    print(f"both legs + lower back synergy-driven ({full.info['n_muscles']} muscles, "
+          f"{full.info['n_synergies']} synergies, mesh {sarcoma_actuation.SAMPLE_MESH_INTERVALS}),"
+          f" modeled contact: surrogates + actuation {t_build:.1f} s; tracking "
+          f"{report['seconds']:.1f} s = {report['seconds'] / t_contact:.2f} x the right-leg "
+          f"modeled-contact tracking, {report['iterations']} iterations, {report['status']}, "
+          f"max residual {max(report['max_residual_force'], report['max_residual_moment']):.1e},"
+          f" max coordinate RMSE {report['max_coordinate_rmse_deg']:.2f} deg; calibration "
+          f"loop {loop:.2f} s")
 
 
 if __name__ == "__main__":

@@ -254,8 +254,8 @@ def full_body_control(trunk_result, mtp_result, right_parameters, model_path=Non
     return FullBodyControl(actuation, commands, info)
 
 
-def sample_full_body_control(n_samples=400, max_degree=4, restarts=3, seed=0,
-                             show_progress=False) -> FullBodyControl:
+def sample_full_body_control(n_samples=400, max_degree=4, restarts=3,
+                             seed=0) -> FullBodyControl:
     """The sample subject's :class:`FullBodyControl`: the chain of
     :func:`nmsm.trunk_synergies.sample_trunk_synergies` (right-leg MTP, left leg, six
     synergies per side; ``restarts``, ``seed``) then :func:`full_body_control`. Kept in
@@ -267,11 +267,10 @@ def sample_full_body_control(n_samples=400, max_degree=4, restarts=3, seed=0,
 
     def build():
         from . import mtp
-        from .datasets import uf_subject_3 as root
         from .trunk_synergies import sample_trunk_synergies
 
         trunk, _, mtp_result = sample_trunk_synergies(restarts=restarts, seed=seed)
-        scaled = root() / "models" / "UF_Subject_3_Scaled.osim"
+        scaled = uf_subject_3() / "models" / "UF_Subject_3_Scaled.osim"
         right = MuscleParameters.from_osim(scaled, list(mtp.read_osim_groups(scaled)
                                                         ["right_leg"]))
         return full_body_control(trunk, mtp_result, right, n_samples=n_samples,

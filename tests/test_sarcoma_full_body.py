@@ -234,3 +234,30 @@ def test_two_sided_synergy_tracking_recovers_known_synergy_activations():
     assert report["max_coordinate_rmse_deg"] < 0.05
     np.testing.assert_allclose(r.synergy_activations, c[::5], atol=3e-3)
     np.testing.assert_allclose(r.muscle_moments[:, 0], r.torques[:, 0], atol=1e-6)
+
+
+def test_parameters_right_calibrated_left_transferred_lower_back_from_the_model():
+    from nmsm.trunk_muscles import LOWER_BACK_MUSCLES, sample_model
+
+    model = sample_model()
+    right = muscle.MuscleParameters.from_osim(model, ["glmax1_r", "soleus_r"])
+
+    class Calibrated:            # an MTP result: its calibrated values replace the model's
+        @staticmethod
+        def muscle_parameters(p):
+            return muscle.MuscleParameters(p.names, p.max_isometric_force * 1.3,
+                                           p.optimal_fiber_length * 0.9,
+                                           p.tendon_slack_length * 1.05,
+                                           p.pennation_angle_at_optimal)
+
+    p = sa.full_body_parameters(Calibrated(), right, model)
+    assert p.names == ["glmax1_r", "soleus_r", "glmax1_l", "soleus_l", *LOWER_BACK_MUSCLES]
+    np.testing.assert_allclose(p.max_isometric_force[:2], 1.3 * right.max_isometric_force)
+    np.testing.assert_allclose(p.optimal_fiber_length[2:4], 0.9 * right.optimal_fiber_length)
+    np.testing.assert_allclose(p.tendon_slack_length[2:4], 1.05 * right.tendon_slack_length)
+    back = muscle.MuscleParameters.from_osim(model, list(LOWER_BACK_MUSCLES))
+    for key in muscle.MuscleParameters._ARRAYS:
+        np.testing.assert_array_equal(getattr(p, key)[4:], getattr(back, key))
+    # the model's own left leg differs from the transferred one (the transfer matters)
+    own_left = muscle.MuscleParameters.from_osim(model, ["glmax1_l", "soleus_l"])
+    assert np.abs(p.max_isometric_force[2:4] - own_left.max_isometric_force).max() > 1.0
