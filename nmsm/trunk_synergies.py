@@ -163,7 +163,8 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
                              seed: int = 0, n_nodes: int = 21, groups: dict | None = None,
                              max_iterations: int = 1000, tolerance: float = 1e-8,
                              pennation: str = "constant_angle",
-                             nmf_restarts: int = 10) -> TrunkSynergyResult:
+                             nmf_restarts: int = 10,
+                             max_activation: float | None = None) -> TrunkSynergyResult:
     """Synergy weights and activations per side (module docstring) on ``data``: the muscles
     with activations in ``data.activations`` are tracked, the others (the lower back)
     minimized. ``groups`` (default: by name suffix, ``_r`` / ``_l``) are the sides;
@@ -173,7 +174,11 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
     random, seeded by ``seed``), the best converged one kept. Synergy activations are
     cubic B-splines of ``n_nodes`` non-negative nodes. Lengths and velocities are data,
     so each tendon force is affine in activation, ``F = A(t) a + P(t)``, and the problem
-    is built from matrix products (CasADi MX). SettingsError when a muscle belongs to no
+    is built from matrix products (CasADi MX). ``max_activation`` (e.g. 1, the bound of the
+    treatment-optimization problems; default none): every muscle's activation stays at or
+    below it, imposed on the spline nodes' activations ``B W`` (the B-spline basis is
+    non-negative and sums to 1, so the activation between nodes cannot exceed the nodes').
+    SettingsError when a muscle belongs to no
     side or a side has fewer muscles than synergies; SolverError when no start converges."""
     import casadi as ca
 
@@ -208,7 +213,7 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
     tracked = set(data.tracked_muscles)
     n_tracked, n_untracked = len(data.tracked_muscles), len(data.untracked_muscles)
 
-    symbols, parts, moment, tracking, effort = [], {}, 0, 0, 0
+    symbols, parts, node_symbols, moment, tracking, effort = [], {}, {}, 0, 0, 0
     for g, muscles in groups.items():
         cols = [data.muscles.index(m) for m in muscles]
         W, B = ca.MX.sym(f"W_{g}", k, len(muscles)), ca.MX.sym(f"B_{g}", n_nodes, k)
@@ -226,6 +231,7 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
         if without:
             effort = effort + ca.sumsqr(A[:, without])
         parts[g] = (W, cols)
+        node_symbols[g] = B
     terms = {}
     if costs.moment_tracking:
         terms["moment_tracking"] = ca.sumsqr(
@@ -240,6 +246,16 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
     x = ca.vertcat(*symbols)
     total = sum(terms.values())
     g_expr = ca.vertcat(*[ca.sum2(W) - 1 for W, _ in parts.values()])
+    n_equal = g_expr.numel()
+    if max_activation is not None:
+        if not (np.isfinite(max_activation) and max_activation > 0):
+            raise SettingsError(f"max_activation must be positive, got {max_activation}")
+        node_activations = [ca.vec(ca.mtimes(node_symbols[g], parts[g][0])) for g in groups]
+        g_expr = ca.vertcat(g_expr, *node_activations)
+    lbg = np.r_[np.zeros(n_equal), np.full(g_expr.numel() - n_equal, -np.inf)]
+    ubg = np.r_[np.zeros(n_equal), np.full(g_expr.numel() - n_equal,
+                                           np.inf if max_activation is None
+                                           else float(max_activation))]
     solver = ipopt.nlp_solver("trunk_synergies", {"x": x, "f": total, "g": g_expr},
                               max_iterations=max_iterations, tolerance=tolerance)
     evaluate = ca.Function("trunk_terms", [x], [moment, *terms.values()])
@@ -270,7 +286,7 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
     t0 = _time.perf_counter()
     best, history = None, []
     for r, x0 in enumerate(starts):
-        sol = ipopt.solve(solver, x0=x0, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        sol = ipopt.solve(solver, x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         history.append({"start": r, "status": sol.status, "cost": sol.objective,
                         "iterations": sol.iterations, "seconds": sol.seconds})
         if sol.status in CONVERGED and (best is None or sol.objective < best.objective):
@@ -288,6 +304,7 @@ def estimate_trunk_synergies(data: NCPData, n_synergies: int = REFERENCE_SYNERGI
                             history, seconds, costs, pennation)
     return _fit(data, groups, synergies, model, seconds,
                 dict(n_synergies=k, restarts=int(restarts), seed=int(seed),
+                     max_activation=None if max_activation is None else float(max_activation),
                      converged_starts=sum(h["status"] in CONVERGED for h in history),
                      cost=float(best.objective), cost_terms=term_values,
                      groups=groups), active, passive)
@@ -411,12 +428,13 @@ def trunk_data(mtp_result, right_parameters: MuscleParameters, left_estimate, mo
 
 def sample_trunk_synergies(n_synergies: int = REFERENCE_SYNERGIES, restarts: int = 3,
                            seed: int = 0, costs: dict | None = None, chain=None,
-                           model_path=None) -> tuple:
+                           model_path=None, max_activation: float | None = None) -> tuple:
     """The sample subject's estimate: :func:`nmsm.contralateral.sample_left_leg` (or
     ``chain`` = ``(LeftLegEstimate, MTPResult, right-leg model parameters)`` from an
     earlier run), :func:`trunk_data`, then :func:`estimate_trunk_synergies` with
     :data:`SAMPLE_COSTS` updated by ``costs``. The left leg's moment RMSEs of the first
-    task are kept in ``info["left_leg_rmse_before"]``.
+    task are kept in ``info["left_leg_rmse_before"]``. ``max_activation``: see
+    :func:`estimate_trunk_synergies`.
 
     Returns ``(TrunkSynergyResult, LeftLegEstimate, MTPResult)``."""
     from . import mtp
@@ -432,7 +450,8 @@ def sample_trunk_synergies(n_synergies: int = REFERENCE_SYNERGIES, restarts: int
         left_estimate, mtp_result, right_parameters = chain
     data = trunk_data(mtp_result, right_parameters, left_estimate, model_path)
     result = estimate_trunk_synergies(data, n_synergies, {**SAMPLE_COSTS, **(costs or {})},
-                                      restarts=restarts, seed=seed)
+                                      restarts=restarts, seed=seed,
+                                      max_activation=max_activation)
     result.info["left_leg_rmse_before"] = dict(left_estimate.rmse)
     result.info["left_leg_r_squared_before"] = dict(left_estimate.r_squared)
     return result, left_estimate, mtp_result

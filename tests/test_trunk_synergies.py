@@ -165,3 +165,20 @@ def test_muscles_without_a_side_and_mismatched_parameters_are_refused():
     np.testing.assert_array_equal(both.pennation_angle_at_optimal, [0.0, 0.1])
     with pytest.raises(ModelError, match="repeat"):
         ts.combine_parameters(a, a)
+
+
+def test_activation_bound_holds_at_every_frame_and_is_active():
+    data, truth, _ = _synthetic(k=3)
+    bound = 0.7 * truth.max()          # the known synergies exceed it: the bound must bite
+    est = ts.estimate_trunk_synergies(data, 3, RECOVERY, restarts=1, seed=1,
+                                      max_activation=bound)
+    a = est.activations.to_numpy()
+    assert a.max() <= bound + 1e-6
+    assert a.max() > bound - 1e-3            # active: the fit needs more than the bound
+    assert est.info["max_activation"] == pytest.approx(bound)
+    # the moments it cannot reach are worse than without the bound, but still close
+    free = ts.estimate_trunk_synergies(data, 3, RECOVERY, restarts=1, seed=1)
+    assert free.activations.to_numpy().max() > bound + 0.01
+    assert max(est.rmse.values()) > max(free.rmse.values())
+    with pytest.raises(SettingsError, match="max_activation must be positive"):
+        ts.estimate_trunk_synergies(data, 3, RECOVERY, restarts=1, max_activation=0.0)
