@@ -196,6 +196,30 @@ def full_body_actuation(surrogates: dict, parameters: MuscleParameters,
                            pennation)
 
 
+def tracking_model_moments(model=None, data=None, frames=None) -> pd.DataFrame:
+    """Inverse-dynamics moments (N m) of the tracking model on the measured cycle (the
+    sample's :func:`nmsm.samples.load_sample_gait_data` by default): the moments the
+    synergy-driven tracking's muscles must produce at the measured motion and ground
+    reactions, at ``frames`` + 1 equally spaced times over the cycle (default one per
+    measured frame); columns ``<coordinate>_moment`` of the actuated coordinates, index
+    time (s). (The shipped ``IDData`` moments come from another filtering and model set-up
+    and differ from these by up to 7 N m at the subtalar joints of the sample.)"""
+    from . import ocp
+    from .ocp.data import experimental_targets
+    from .ocp.problem import DEFAULTS
+
+    if data is None:
+        model_path, data = ocp.load_sample_gait_data()
+        model = model if model is not None else model_path
+    model = model if isinstance(model, ocp.TorqueDrivenModel) else \
+        ocp.TorqueDrivenModel(model, data.load_bodies)
+    n = int(frames if frames is not None else len(data.time) - 1)
+    exp = experimental_targets(model, data, n, DEFAULTS["contact_threshold"])
+    return pd.DataFrame(exp["tau"], columns=[f"{c}_moment" for c in model.actuated],
+                        index=pd.Index(data.time[0] + exp["phase"] * data.duration,
+                                       name="time"))
+
+
 @dataclass
 class FullBodyControl:
     """The synergy-driven muscles of both legs and the lower back: the actuation, the

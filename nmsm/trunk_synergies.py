@@ -428,13 +428,15 @@ def trunk_data(mtp_result, right_parameters: MuscleParameters, left_estimate, mo
 
 def sample_trunk_synergies(n_synergies: int = REFERENCE_SYNERGIES, restarts: int = 3,
                            seed: int = 0, costs: dict | None = None, chain=None,
-                           model_path=None, max_activation: float | None = None) -> tuple:
+                           model_path=None, max_activation: float | None = None,
+                           joint_moments=None) -> tuple:
     """The sample subject's estimate: :func:`nmsm.contralateral.sample_left_leg` (or
     ``chain`` = ``(LeftLegEstimate, MTPResult, right-leg model parameters)`` from an
     earlier run), :func:`trunk_data`, then :func:`estimate_trunk_synergies` with
     :data:`SAMPLE_COSTS` updated by ``costs``. The left leg's moment RMSEs of the first
     task are kept in ``info["left_leg_rmse_before"]``. ``max_activation``: see
-    :func:`estimate_trunk_synergies`.
+    :func:`estimate_trunk_synergies`; ``joint_moments``: the moments to track (default
+    ``IDData/gait_1.sto``), see :func:`trunk_data`.
 
     Returns ``(TrunkSynergyResult, LeftLegEstimate, MTPResult)``."""
     from . import mtp
@@ -448,7 +450,7 @@ def sample_trunk_synergies(n_synergies: int = REFERENCE_SYNERGIES, restarts: int
             scaled, list(mtp.read_osim_groups(scaled)["right_leg"]))
     else:
         left_estimate, mtp_result, right_parameters = chain
-    data = trunk_data(mtp_result, right_parameters, left_estimate, model_path)
+    data = trunk_data(mtp_result, right_parameters, left_estimate, model_path, joint_moments)
     result = estimate_trunk_synergies(data, n_synergies, {**SAMPLE_COSTS, **(costs or {})},
                                       restarts=restarts, seed=seed,
                                       max_activation=max_activation)

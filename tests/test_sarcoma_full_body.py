@@ -261,3 +261,20 @@ def test_parameters_right_calibrated_left_transferred_lower_back_from_the_model(
     # the model's own left leg differs from the transferred one (the transfer matters)
     own_left = muscle.MuscleParameters.from_osim(model, ["glmax1_l", "soleus_l"])
     assert np.abs(p.max_isometric_force[2:4] - own_left.max_isometric_force).max() > 1.0
+
+
+def test_tracking_model_moments_are_the_inverse_dynamics_of_the_cycle():
+    data, (q, u, a) = synthetic_cycle()
+    tm = ocp.TorqueDrivenModel(PLANAR, data.load_bodies)
+    moments = sa.tracking_model_moments(tm, data)
+    assert list(moments.columns) == [f"{c}_moment" for c in tm.actuated]
+    np.testing.assert_allclose(moments.index.to_numpy(), data.time, atol=1e-12)
+    exact = tm.moments(q, u, a, data.loads)[:, tm.actuated_index]
+    scale = np.ptp(exact)
+    assert scale > 1.0
+    # splines of the sampled motion against the analytic derivatives (less exact at the
+    # cycle's ends, where the spline has no neighbours)
+    np.testing.assert_allclose(moments.to_numpy()[5:-5], exact[5:-5], atol=2e-3 * scale)
+    np.testing.assert_allclose(moments.to_numpy(), exact, atol=4e-2 * scale)
+    coarse = sa.tracking_model_moments(tm, data, frames=20)
+    np.testing.assert_allclose(coarse.to_numpy()[1:-1], exact[5:-5:5], atol=2e-3 * scale)
