@@ -278,13 +278,21 @@ def full_body_control(trunk_result, mtp_result, right_parameters, model_path=Non
     return FullBodyControl(actuation, commands, info)
 
 
-def sample_full_body_control(n_samples=400, max_degree=4, restarts=3,
-                             seed=0) -> FullBodyControl:
+def sample_full_body_control(n_samples=400, max_degree=4, restarts=3, seed=0,
+                             max_activation=1.0,
+                             moments="tracking_model") -> FullBodyControl:
     """The sample subject's :class:`FullBodyControl`: the chain of
     :func:`nmsm.trunk_synergies.sample_trunk_synergies` (right-leg MTP, left leg, six
-    synergies per side; ``restarts``, ``seed``) then :func:`full_body_control`. Kept in
+    synergies per side; ``restarts``, ``seed``; activations at most ``max_activation``,
+    the tracking's bound; the joint moments tracked: ``moments="tracking_model"``, those of
+    :func:`tracking_model_moments`, which the tracking's muscles must produce, or
+    ``"IDData"``, the shipped files) then :func:`full_body_control`. Kept in
     :mod:`nmsm.cache` (keyed by the arguments, the sample files and nmsm's source), so a
     second call with a cache folder set loads it."""
+    from .errors import SettingsError
+
+    if moments not in ("tracking_model", "IDData"):
+        raise SettingsError(f"moments must be 'tracking_model' or 'IDData', got {moments!r}")
     from .cache import cached
     from .datasets import uf_subject_3
     from .trunk_muscles import sample_model
@@ -293,7 +301,10 @@ def sample_full_body_control(n_samples=400, max_degree=4, restarts=3,
         from . import mtp
         from .trunk_synergies import sample_trunk_synergies
 
-        trunk, _, mtp_result = sample_trunk_synergies(restarts=restarts, seed=seed)
+        joint_moments = tracking_model_moments() if moments == "tracking_model" else None
+        trunk, _, mtp_result = sample_trunk_synergies(restarts=restarts, seed=seed,
+                                                      max_activation=max_activation,
+                                                      joint_moments=joint_moments)
         scaled = uf_subject_3() / "models" / "UF_Subject_3_Scaled.osim"
         right = MuscleParameters.from_osim(scaled, list(mtp.read_osim_groups(scaled)
                                                         ["right_leg"]))
@@ -302,7 +313,9 @@ def sample_full_body_control(n_samples=400, max_degree=4, restarts=3,
 
     return cached("sample_full_body_control",
                   {"n_samples": int(n_samples), "max_degree": int(max_degree),
-                   "restarts": int(restarts), "seed": int(seed)},
+                   "restarts": int(restarts), "seed": int(seed),
+                   "max_activation": None if max_activation is None else float(max_activation),
+                   "moments": str(moments)},
                   build, files=[uf_subject_3(), sample_model()])
 
 
