@@ -53,10 +53,15 @@ FULL_BODY_COORDINATES = RIGHT_LEG_COORDINATES + LEFT_LEG_COORDINATES + LUMBAR_CO
 #: Muscle groups (one surrogate each): name -> (model muscle group or muscles, coordinates).
 GROUP_COORDINATES = {"right_leg": RIGHT_LEG_COORDINATES, "left_leg": LEFT_LEG_COORDINATES,
                      "lower_back": LUMBAR_COORDINATES}
-#: Mesh of the sample's pre-surgery tracking (intervals over the cycle).
+#: Mesh of the sample's pre-surgery tracking (intervals over the cycle; one solve takes
+#: 0.5-1.5 min on 2 cores).
 SAMPLE_MESH_INTERVALS = 20
-#: Allowable coordinate error (deg) of the sample's pre-surgery tracking (chapter 9's).
-SAMPLE_COORDINATE_ERROR_DEG = 1.5
+#: Allowable coordinate error (deg) of the sample's pre-surgery tracking and allowable
+#: error of its synergy activations (step 3's peak 3-8; their rows of weights sum to 1):
+#: with chapter 9's 1.5 deg and 0.2 the fixed synergies hold the motion up to 5.4 deg from
+#: the measured one, with these 3.4 deg (see :func:`pre_surgery_tracking`).
+SAMPLE_COORDINATE_ERROR_DEG = 0.5
+SAMPLE_SYNERGY_ACTIVATION_ERROR = 2.0
 #: Acceptance of the pre-surgery tracking (issue 18): residuals (N, N m) and RMSE (deg).
 ACCEPTANCE = {"max_residual": 1e-6, "max_coordinate_rmse_deg": 2.0}
 #: IPOPT statuses that count as converged.
@@ -322,6 +327,7 @@ def sample_full_body_control(n_samples=400, max_degree=4, restarts=3, seed=0,
 def pre_surgery_tracking(control: FullBodyControl, model=None, data=None, contact=None,
                          mesh_intervals=SAMPLE_MESH_INTERVALS,
                          coordinate_error_deg=SAMPLE_COORDINATE_ERROR_DEG,
+                         synergy_activation_error=SAMPLE_SYNERGY_ACTIVATION_ERROR,
                          show_progress=False, **options):
     """The synergy-driven tracking of the sample cycle (:func:`nmsm.ocp.track`) with
     ``control``'s muscles on both legs and the lumbar joint, its synergy activations
@@ -329,8 +335,19 @@ def pre_surgery_tracking(control: FullBodyControl, model=None, data=None, contac
     :class:`nmsm.ocp.ContactModel` or GCP results; default
     :func:`nmsm.samples.sample_foot_contact` with its quick stages). ``model``, ``data``:
     default :func:`nmsm.samples.load_sample_gait_data` (the scaled model, whose skeleton
-    is the lower-back model's). ``options`` go to :func:`nmsm.ocp.track`. Returns
-    ``(SynergyTrackingResult, tracking_report)``; SolverError when IPOPT fails."""
+    is the lower-back model's). Allowable errors ``coordinate_error_deg`` (deg) and
+    ``synergy_activation_error``; ``options`` go to :func:`nmsm.ocp.track`. Returns
+    ``(SynergyTrackingResult, tracking_report)``; SolverError when IPOPT fails.
+
+    On the sample (mesh 20, :func:`sample_full_body_control`) IPOPT converges with
+    residuals below 1e-8, but the coordinates stay 1-3.4 deg RMSE from the measured ones
+    (largest at the left knee and hip rotation): twelve fixed synergies span a
+    twelve-dimensional set of the fifteen muscle moments at a pose, and the hip flexors
+    (iliacus, sartorius) and toe extensors reach activation 1 at some nodes, so the motion
+    changes until the muscles can produce its moments. Measured: synergy vectors fitted to
+    the shipped ``IDData`` moments without the activation bound, 8.2 deg (5.7 deg with
+    these allowable errors); with the bound, 7.8 / 4.5 deg; with the bound and the tracking
+    model's moments, 5.4 / 3.4 deg; all muscles twice as strong, 3.9 deg instead of 5.7."""
     from . import ocp
 
     if data is None:
@@ -343,7 +360,8 @@ def pre_surgery_tracking(control: FullBodyControl, model=None, data=None, contac
     t0 = _time.perf_counter()
     result = ocp.track(model, data, mesh_intervals=mesh_intervals,
                        coordinate_error_deg=coordinate_error_deg, muscles=control.muscles,
-                       synergy_activations=control.synergy_activations, contact=contact,
+                       synergy_activations=control.synergy_activations,
+                       synergy_activation_error=synergy_activation_error, contact=contact,
                        show_progress=show_progress, **options)
     seconds = _time.perf_counter() - t0
     return result, tracking_report(result, seconds)
