@@ -66,7 +66,7 @@ def main():
     print(f"surrogate + whole-leg MTP + NMF: {t_setup:.1f} s ({t_setup / t_free:.1f} x "
           "free-reaction tracking)")
     t0 = time.perf_counter()
-    trunk, _, mtp_result = trunk_synergies.sample_trunk_synergies()
+    trunk, left, mtp_result = trunk_synergies.sample_trunk_synergies()
     t_trunk = time.perf_counter() - t0
     print(f"whole-leg MTP + left leg + lower-back synergies ({trunk.n_synergies} per side, "
           f"{trunk.info['restarts']} starts): {t_trunk:.1f} s ({t_trunk / t_free:.1f} x "
@@ -82,7 +82,12 @@ def main():
     t0 = time.perf_counter()
     right = MuscleParameters.from_osim(model_path,
                                        list(mtp.read_osim_groups(model_path)["right_leg"]))
-    full = sarcoma_actuation.full_body_control(trunk, mtp_result, right)
+    # the synergies of sample_full_body_control: activations <= 1, the tracking model's
+    # moments (the same MTP and left leg as above)
+    bounded, _, _ = trunk_synergies.sample_trunk_synergies(
+        chain=(left, mtp_result, right), max_activation=1.0,
+        joint_moments=sarcoma_actuation.tracking_model_moments(model, data))
+    full = sarcoma_actuation.full_body_control(bounded, mtp_result, right)
     t_build = time.perf_counter() - t0
     t0 = time.perf_counter()
     try:
@@ -95,7 +100,8 @@ def main():
     loop = calibration_loop()
     print(f"both legs + lower back synergy-driven ({full.info['n_muscles']} muscles, "
           f"{full.info['n_synergies']} synergies, mesh {sarcoma_actuation.SAMPLE_MESH_INTERVALS}),"
-          f" modeled contact: surrogates + actuation {t_build:.1f} s; tracking "
+          f" modeled contact: synergies (bounded) + surrogates + actuation {t_build:.1f} s; "
+          f"tracking "
           f"{report['seconds']:.1f} s = {report['seconds'] / t_contact:.2f} x the right-leg "
           f"modeled-contact tracking, {report['iterations']} iterations, {report['status']}, "
           f"max residual {max(report['max_residual_force'], report['max_residual_moment']):.1e},"
