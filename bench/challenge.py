@@ -27,6 +27,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
+from nmsm.book import calibration_loop_seconds as calibration_loop  # noqa: E402
 from nmsm import batch  # noqa: E402
 from nmsm.challenge import TEMPLATE, parse_submission
 from nmsm.challenge.score import score  # noqa: E402
@@ -49,15 +50,6 @@ def entry(folder, repeats):
     value = workload(repeats)
     (Path(folder) / "value.txt").write_text(repr(value))
     return {"value": value}
-
-
-def calibration_loop() -> float:
-    """The project's calibration loop (about 1 s on a fast machine, 4 s on a slow one)."""
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(10 ** 7):
-        s += i * i
-    return time.perf_counter() - t0
 
 
 def real_subject():

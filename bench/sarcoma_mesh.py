@@ -20,6 +20,7 @@ from pathlib import Path
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
+from nmsm.book import calibration_loop_seconds as calibration_loop  # noqa: E402
 from nmsm import ocp, sarcoma, sarcoma_sweep as S  # noqa: E402
 from nmsm.errors import DataError  # noqa: E402
 
@@ -30,14 +31,6 @@ TOLERANCES = {"stride_time": (0.01, 0.0), "stride_length": (0.01, 0.0),
               "spatial_symmetry": (0.0, 0.005), "temporal_symmetry": (0.0, 0.005),
               "metabolic_cost": (0.02, 0.0), "cost_of_transport": (0.02, 0.0),
               "peak_activation_psoas_r": (0.0, 0.02)}
-
-
-def calibration_loop() -> float:
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(10 ** 7):
-        s += i * i
-    return time.perf_counter() - t0
 
 
 def agree(a, b, rtol, atol) -> bool:

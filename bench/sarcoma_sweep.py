@@ -20,18 +20,11 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
+from nmsm.book import calibration_loop_seconds as calibration_loop  # noqa: E402
 from nmsm import sarcoma_sweep as S  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "measured" / "sarcoma_sweep.json"
 KEYS = ("stride_time", "stride_length", "temporal_symmetry", "cost_of_transport")
-
-
-def calibration_loop() -> float:
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(10 ** 7):
-        s += i * i
-    return time.perf_counter() - t0
 
 
 def main(strengths):
