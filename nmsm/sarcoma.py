@@ -98,31 +98,74 @@ def resection_table() -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def post_surgery_actuation(muscles, psoas_strength=1.0, resected=None):
+#: Lower-back muscles of the lower-back model (:mod:`nmsm.trunk_muscles`) removed with the
+#: operated side's ilium: erector spinae (Table 4.2's "Erector Spinae*", most branches).
+RESECTED_LOWER_BACK = ("ercspn",)
+#: Lower-back muscles of that model kept on the operated side: internal and external oblique.
+KEPT_LOWER_BACK = ("intobl", "extobl")
+SIDES = ("r", "l")
+
+
+def psoas_muscle(side="r") -> str:
+    """The psoas of ``side`` ('r' or 'l'; SettingsError otherwise)."""
+    if side not in SIDES:
+        raise SettingsError(f"side must be 'r' or 'l', got {side!r}")
+    return f"psoas_{side}"
+
+
+def resected_muscles(side="l", lower_back=True) -> list:
+    """The muscles removed on the operated ``side`` ('r' or 'l') of the full-body model
+    (:mod:`nmsm.sarcoma_actuation`): the hip muscles of :data:`RESECTED_MUSCLES` (Table
+    4.2 as reconstructed in the module docstring) of that side, then, with ``lower_back``,
+    that side's erector spinae (:data:`RESECTED_LOWER_BACK`).
+
+    Trunk muscles. The reference removes "the lower back and hip muscles" attached to the
+    resected ilium and marks with "*A few branches of these muscles remain" exactly two
+    trunk muscles of Table 4.2, multifidus and erector spinae: removed, most branches.
+    Quadratus lumborum (iliac crest to the twelfth rib and lumbar transverse processes)
+    is removed too (module docstring). Of these the lower-back model has the erector
+    spinae only (one straight path per side, pelvis to torso), so the whole ``ercspn``
+    of the side is removed (all branches: a few remain in the reference). The internal
+    and external obliques (:data:`KEPT_LOWER_BACK`) are kept: the reference lists them
+    among the spine model's muscles but, searched for "oblique", its text names them
+    only in that list and in Table 4.2, never among the removed or the "lower back"
+    muscles, and gives them no "*"; they are abdominal-wall muscles, which the
+    reconstruction reattaches. Both choices are assumptions (the table's bold marks are
+    lost). The psoas (:func:`psoas_muscle`) is not listed: it is scaled."""
+    if side not in SIDES:
+        raise SettingsError(f"side must be 'r' or 'l', got {side!r}")
+    names = [m[:-2] + "_" + side for m in RESECTED_MUSCLES]
+    if lower_back:
+        names += [f"{m}_{side}" for m in RESECTED_LOWER_BACK]
+    return names
+
+
+def post_surgery_actuation(muscles, psoas_strength=1.0, resected=None, psoas=PSOAS):
     """The post-surgery :class:`nmsm.ocp.MuscleActuation`: ``resected`` muscles (default
-    :data:`RESECTED_MUSCLES`) removed (strength 0, passive force included), psoas maximum
-    isometric force scaled by ``psoas_strength`` (0 = removed). Synergy vectors and the
-    other muscles unchanged. Unknown names raise :class:`ModelError` naming them."""
+    :data:`RESECTED_MUSCLES`) removed (strength 0, passive force included), the ``psoas``
+    muscle's (default :data:`PSOAS`, the right; ``psoas_muscle("l")`` for the left study)
+    maximum isometric force scaled by ``psoas_strength`` (0 = removed). Synergy vectors
+    and the other muscles unchanged. Unknown names raise :class:`ModelError` naming them."""
     resected = list(RESECTED_MUSCLES if resected is None else resected)
     names = muscles.muscle_names
-    unknown = [m for m in resected + [PSOAS] if m not in names]
+    unknown = [m for m in resected + [psoas] if m not in names]
     if unknown:
         raise ModelError(f"resection: muscle(s) {', '.join(unknown)} not in the muscle set "
                          f"({', '.join(names)})")
-    if PSOAS in resected:
-        raise SettingsError(f"{PSOAS} is the studied muscle: scale it with psoas_strength, "
+    if psoas in resected:
+        raise SettingsError(f"{psoas} is the studied muscle: scale it with psoas_strength, "
                             "do not list it as resected")
     psoas_strength = float(psoas_strength)
     if not (np.isfinite(psoas_strength) and psoas_strength >= 0):
         raise SettingsError(f"psoas_strength must be finite and >= 0, got {psoas_strength}")
-    return muscles.with_strength(surgery_scales(psoas_strength, resected))
+    return muscles.with_strength(surgery_scales(psoas_strength, resected, psoas))
 
 
-def surgery_scales(psoas_strength=1.0, resected=None) -> dict:
+def surgery_scales(psoas_strength=1.0, resected=None, psoas=PSOAS) -> dict:
     """{muscle: strength scale} of the surgery: 0 for the resected, ``psoas_strength``
-    for the psoas."""
+    for the ``psoas`` muscle (default the right, :data:`PSOAS`)."""
     resected = list(RESECTED_MUSCLES if resected is None else resected)
-    return {**{m: 0.0 for m in resected}, PSOAS: float(psoas_strength)}
+    return {**{m: 0.0 for m in resected}, psoas: float(psoas_strength)}
 
 
 # ------------------------------------------------------------------ pre-surgery muscles

@@ -284,8 +284,8 @@ def full_body_control(trunk_result, mtp_result, right_parameters, model_path=Non
 
 
 def sample_full_body_control(n_samples=400, max_degree=4, restarts=3, seed=0,
-                             max_activation=1.0,
-                             moments="tracking_model") -> FullBodyControl:
+                             max_activation=1.0, moments="tracking_model",
+                             cache_folder=None) -> FullBodyControl:
     """The sample subject's :class:`FullBodyControl`: the chain of
     :func:`nmsm.trunk_synergies.sample_trunk_synergies` (right-leg MTP, left leg, six
     synergies per side; ``restarts``, ``seed``; activations at most ``max_activation``,
@@ -293,7 +293,8 @@ def sample_full_body_control(n_samples=400, max_degree=4, restarts=3, seed=0,
     :func:`tracking_model_moments`, which the tracking's muscles must produce, or
     ``"IDData"``, the shipped files) then :func:`full_body_control`. Kept in
     :mod:`nmsm.cache` (keyed by the arguments, the sample files and nmsm's source), so a
-    second call with a cache folder set loads it."""
+    second call with a cache folder set (``cache_folder``, default ``NMSM_CACHE_DIR``)
+    loads it."""
     from .errors import SettingsError
 
     if moments not in ("tracking_model", "IDData"):
@@ -321,7 +322,7 @@ def sample_full_body_control(n_samples=400, max_degree=4, restarts=3, seed=0,
                    "restarts": int(restarts), "seed": int(seed),
                    "max_activation": None if max_activation is None else float(max_activation),
                    "moments": str(moments)},
-                  build, files=[uf_subject_3(), sample_model()])
+                  build, files=[uf_subject_3(), sample_model()], folder=cache_folder)
 
 
 def pre_surgery_tracking(control: FullBodyControl, model=None, data=None, contact=None,
@@ -395,3 +396,53 @@ def tracking_report(result, seconds=float("nan")) -> dict:
                               and report["max_coordinate_rmse_deg"]
                               < ACCEPTANCE["max_coordinate_rmse_deg"])
     return report
+
+
+def _left_outcomes(result, post_surgery_muscles, body_mass, threshold):
+    from . import sarcoma
+
+    return sarcoma.outcomes(result, post_surgery_muscles, body_mass, operated_side="l",
+                            threshold=threshold)
+
+
+def full_body_setup(cache_folder=None, mesh_intervals: int = SAMPLE_MESH_INTERVALS):
+    """The pelvic sarcoma study on the full-body model, the left side operated (the
+    reference's): a :class:`nmsm.sarcoma_sweep.SweepSetup` with the muscles of
+    :func:`sample_full_body_control`, modeled contact of both feet (the quick GCP stages,
+    the cache entry chapter 9's set-up uses), the reference = :func:`pre_surgery_tracking`
+    at ``mesh_intervals``, chapter 9's design options (:data:`nmsm.sarcoma_sweep.
+    DESIGN_OPTIONS`) plus the contact, events at :data:`nmsm.sarcoma.CONTACT_EVENT_THRESHOLD`,
+    outcomes of the left (operated) side, resected = :func:`nmsm.sarcoma.resected_muscles`
+    ``("l")`` and psoas_l scaled. The control, the contact and the tracking are cached in
+    ``cache_folder`` (:mod:`nmsm.cache`). Use: ``sarcoma_sweep.run_sweep(folder,
+    sarcoma.PSOAS_STRENGTHS, "nmsm.sarcoma_actuation:full_body_setup")``."""
+    import functools
+
+    from . import ocp, sarcoma
+    from .cache import cached
+    from .datasets import uf_subject_3
+    from .model import Model
+    from .sarcoma_sweep import DESIGN_OPTIONS, SweepSetup
+
+    root = uf_subject_3()
+    mesh_intervals = int(mesh_intervals)
+    control = sample_full_body_control(cache_folder=cache_folder)
+    model_path, data = ocp.load_sample_gait_data()
+    model = ocp.TorqueDrivenModel(model_path, data.load_bodies)
+    gcp = cached("sarcoma_foot_contact", {"quick": True},
+                 lambda: ocp.sample_foot_contact(quick=True), files=[root],
+                 folder=cache_folder)
+    contact = ocp.ContactModel(model, gcp)
+    reference, _ = cached(
+        "sarcoma_full_body_pre_surgery",
+        {"mesh_intervals": mesh_intervals, "contact": "quick",
+         "coordinate_error_deg": SAMPLE_COORDINATE_ERROR_DEG,
+         "synergy_activation_error": SAMPLE_SYNERGY_ACTIVATION_ERROR},
+        lambda: pre_surgery_tracking(control, model, data, contact=contact,
+                                     mesh_intervals=mesh_intervals),
+        files=[root], folder=cache_folder)
+    threshold = sarcoma.CONTACT_EVENT_THRESHOLD
+    return SweepSetup(model, data, reference, control.muscles, Model.load(model_path).mass,
+                      dict(DESIGN_OPTIONS, contact=contact), threshold,
+                      functools.partial(_left_outcomes, threshold=threshold),
+                      resected=sarcoma.resected_muscles("l"), psoas=sarcoma.psoas_muscle("l"))

@@ -64,6 +64,8 @@ class SweepSetup:
     design_options: dict = field(default_factory=dict)
     threshold: float = 20.0
     outcome_function: object = None
+    resected: list = None
+    psoas: str = "psoas_r"
 
     def outcomes(self, result, post_surgery_muscles) -> dict:
         from . import sarcoma
@@ -123,20 +125,24 @@ def sweep_case(folder, setup: str, psoas_strength: float, resected=None,
                setup_options=None) -> dict:
     """One batch task: the post-surgery design at ``psoas_strength`` (results in
     ``folder``) and its outcomes, or ``converged`` False with the solver's message;
-    ``setup_options``: keyword arguments of the set-up function (e.g. ``mesh_intervals``)."""
+    ``setup_options``: keyword arguments of the set-up function (e.g. ``mesh_intervals``);
+    ``resected`` None: the set-up's (:attr:`SweepSetup.resected`); the set-up's psoas is
+    scaled."""
     from . import ocp, sarcoma
     from .errors import SolverError
 
     folder = Path(folder)
     s = load_setup(setup)(cache_dir() or folder.parent / "_setup", **(setup_options or {}))
+    resected = s.resected if resected is None else resected
+    post = sarcoma.post_surgery_actuation(s.muscles, psoas_strength, resected, s.psoas)
     try:
         result = ocp.design(s.model, s.data, s.reference, muscles=s.muscles,
-                            strength=sarcoma.surgery_scales(psoas_strength, resected),
+                            strength=sarcoma.surgery_scales(psoas_strength, resected, s.psoas),
                             results_dir=folder / "design", show_progress=False,
                             **s.design_options)
     except SolverError as exc:
         return dict(converged=False, message=str(exc))
-    row = s.outcomes(result, sarcoma.post_surgery_actuation(s.muscles, psoas_strength, resected))
+    row = s.outcomes(result, post)
     row.update(iterations=int(result.solver.get("iterations", -1)),
                max_constraint_violation=float(result.solver.get("max_constraint_violation",
                                                                 math.nan)))
