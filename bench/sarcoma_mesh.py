@@ -6,9 +6,14 @@ study's threshold and at 20 N, so a swing-phase scuff (a short vertical-force bl
 the threshold hides shows up as a difference. Writes bench/measured/sarcoma_mesh.json,
 which chapter 9 reads.
 
-Run: ``python bench/sarcoma_mesh.py [--meshes 25,50,100] [--workers N] [--results DIR]``
+Run: ``python bench/sarcoma_mesh.py [--meshes 25,50,100] [--workers N] [--results DIR]
+[--setup MODULE:FUNCTION] [--resected M1,M2,...] [--out FILE]``
 (DIR keeps the cases: a rerun resumes; ``--workers``: cases at a time on a LocalCluster,
-default 1 = one after another; about an hour on 2 cores).
+default 1 = one after another; about an hour on 2 cores). ``--setup``: the study's set-up
+(default chapter 9's ``nmsm.sarcoma_sweep:contact_setup``; the full-body, left-operated
+study: ``nmsm.sarcoma_actuation:full_body_setup``); ``--resected``: the removed muscles
+(default the set-up's); ``--out``: the JSON written (default bench/measured/sarcoma_mesh.json;
+give another name for another set-up, so chapter 9's file stays).
 """
 import json
 import os
@@ -32,6 +37,12 @@ TOLERANCES = {"stride_time": (0.01, 0.0), "stride_length": (0.01, 0.0),
               "peak_activation_psoas_r": (0.0, 0.02)}
 
 
+def tolerances(psoas="psoas_r") -> dict:
+    """:data:`TOLERANCES` with the peak activation of the set-up's scaled ``psoas``."""
+    return {("peak_activation_" + psoas if k == "peak_activation_psoas_r" else k): v
+            for k, v in TOLERANCES.items()}
+
+
 def calibration_loop() -> float:
     t0 = time.perf_counter()
     s = 0
@@ -44,21 +55,28 @@ def agree(a, b, rtol, atol) -> bool:
     return abs(a - b) <= atol + rtol * max(abs(a), abs(b))
 
 
-def main(meshes, results, workers=1):
+def main(meshes, results, workers=1, setup_name=S.DEFAULT_SETUP, resected=None, out_path=OUT):
     loops = [calibration_loop()]
     print(f"calibration loop: {loops[0]:.2f} s")
     os.environ.setdefault("NMSM_CACHE_DIR", str(results / "cache"))
+    make_setup = S.load_setup(setup_name)
     out = dict(meshes=list(meshes), strengths=list(sarcoma.PSOAS_STRENGTHS),
                tolerances=TOLERANCES, outcomes={}, events_20N={}, seconds={}, failed={},
                solver={})
+    if setup_name != S.DEFAULT_SETUP or resected is not None:
+        out.update(setup=setup_name, resected=resected)
     for mesh in meshes:
         t0 = time.perf_counter()
-        setup = S.contact_setup(mesh_intervals=mesh)
+        setup = make_setup(mesh_intervals=mesh)
         t_setup = time.perf_counter() - t0
+        tol = tolerances(setup.psoas)
+        out["tolerances"] = tol
+        removed = setup.resected if resected is None else resected
+        side = setup.psoas[-1]
         pre = setup.outcomes(setup.reference, setup.muscles)
         t0 = time.perf_counter()
-        sweep = S.run_sweep(results / f"mesh_{mesh}", sarcoma.PSOAS_STRENGTHS,
-                            setup_options={"mesh_intervals": mesh},
+        sweep = S.run_sweep(results / f"mesh_{mesh}", sarcoma.PSOAS_STRENGTHS, setup_name,
+                            setup_options={"mesh_intervals": mesh}, resected=resected,
                             scheduler="serial" if workers == 1 else None, n_workers=workers,
                             show_progress=False)
         t_sweep = time.perf_counter() - t0
@@ -68,17 +86,18 @@ def main(meshes, results, workers=1):
             """The outcomes with events at 20 N, or the reason there are none (a scuff
             can break the event sequence: e.g. no toe-off inside the cycle)."""
             try:
-                v = sarcoma.outcomes(result, muscles, setup.body_mass, threshold=20.0)
+                v = sarcoma.outcomes(result, muscles, setup.body_mass, operated_side=side,
+                                     threshold=20.0)
             except DataError as exc:
                 return {"error": str(exc)}
-            return {c: float(v[c]) for c in TOLERANCES}
+            return {c: float(v[c]) for c in tol}
 
         low = {"pre-surgery": low_threshold(setup.reference, setup.muscles)}
         for s in sweep.table.index:
             result = ocp.load_result(results / f"mesh_{mesh}" / S.task_name(s) / "design")
             low[f"psoas {100 * s:.0f} %"] = low_threshold(
-                result, sarcoma.post_surgery_actuation(setup.muscles, s))
-        out["outcomes"][str(mesh)] = {k: {c: float(v[c]) for c in TOLERANCES} for k, v in
+                result, sarcoma.post_surgery_actuation(setup.muscles, s, removed, setup.psoas))
+        out["outcomes"][str(mesh)] = {k: {c: float(v[c]) for c in tol} for k, v in
                                       rows.items()}
         out["events_20N"][str(mesh)] = low
         out["seconds"][str(mesh)] = dict(setup=t_setup, sweep=t_sweep)
@@ -95,7 +114,8 @@ def main(meshes, results, workers=1):
     out["agree"] = {}
     for m1, m2 in zip(meshes[:-1], meshes[1:]):
         a, b = out["outcomes"][str(m1)], out["outcomes"][str(m2)]
-        verdict = {case: {c: agree(a[case][c], b[case][c], *TOLERANCES[c]) for c in TOLERANCES}
+        tol = out["tolerances"]
+        verdict = {case: {c: agree(a[case][c], b[case][c], *tol[c]) for c in tol}
                    for case in a if case in b}
         out["agree"][f"{m1}-{m2}"] = verdict
         for case, row in verdict.items():
@@ -105,13 +125,16 @@ def main(meshes, results, workers=1):
     loops.append(calibration_loop())
     out["calibration_loop_seconds"] = loops
     print(f"calibration loop: {loops[-1]:.2f} s")
-    OUT.parent.mkdir(exist_ok=True)
-    OUT.write_text(json.dumps(out, indent=1) + "\n")
-    print(f"written: {OUT}")
+    out_path = Path(out_path)
+    out_path.parent.mkdir(exist_ok=True)
+    out_path.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"written: {out_path}")
 
 
 if __name__ == "__main__":
     args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
     chosen = [int(v) for v in args.get("--meshes", "25,50,100").split(",")]
     folder = Path(args["--results"]) if "--results" in args else Path(tempfile.mkdtemp())
-    main(chosen, folder, int(args.get("--workers", 1)))
+    main(chosen, folder, int(args.get("--workers", 1)), args.get("--setup", S.DEFAULT_SETUP),
+         [m for m in args["--resected"].split(",") if m] if "--resected" in args else None,
+         Path(args["--out"]) if "--out" in args else OUT)

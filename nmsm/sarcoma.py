@@ -10,9 +10,14 @@ speed stays the pre-surgery one, activations lie in [0, 1]; otherwise the proble
 verification problem. Outcomes: stride length and time, cadence, stance width, spatial and
 temporal symmetry, metabolic cost (Bhargava) and cost of transport.
 
-Here (sample subject): only the right leg has EMG and muscles, so the right side is the
-operated side; the model's lumbar joint is torque-driven (no trunk muscles), so the trunk
-removals of Table 4.2 cannot be represented and the lumbar torques stay ideal.
+Here (sample subject), chapter 9's study: only the right leg has EMG and muscles, so the
+right side is the operated side; the model's lumbar joint is torque-driven (no trunk
+muscles), so the trunk removals of Table 4.2 cannot be represented and the lumbar torques
+stay ideal. The full-body model (:mod:`nmsm.sarcoma_actuation`: both legs and the lower
+back synergy-driven) is operated on the left, as the reference did:
+:func:`resected_muscles` ``("l")`` (the hip muscles below and the left erector spinae) and
+``psoas_l`` scaled (the ``psoas`` argument of :func:`post_surgery_actuation` and
+:func:`surgery_scales`; :func:`nmsm.sarcoma_actuation.full_body_setup` for the sweep).
 
 Resected muscles (:data:`RESECTED_MUSCLES`). The text of Table 4.2 marks the removed
 muscles in bold, which the text extraction lost; the set is reconstructed from the
