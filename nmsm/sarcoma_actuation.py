@@ -418,21 +418,15 @@ def full_body_setup(cache_folder=None, mesh_intervals: int = SAMPLE_MESH_INTERVA
     sarcoma.PSOAS_STRENGTHS, "nmsm.sarcoma_actuation:full_body_setup")``."""
     import functools
 
-    from . import ocp, sarcoma
+    from . import sarcoma
     from .cache import cached
     from .datasets import uf_subject_3
-    from .model import Model
-    from .sarcoma_sweep import DESIGN_OPTIONS, SweepSetup
+    from .sarcoma_sweep import DESIGN_OPTIONS, SweepSetup, sample_contact_model
 
     root = uf_subject_3()
     mesh_intervals = int(mesh_intervals)
     control = sample_full_body_control(cache_folder=cache_folder)
-    model_path, data = ocp.load_sample_gait_data()
-    model = ocp.TorqueDrivenModel(model_path, data.load_bodies)
-    gcp = cached("sarcoma_foot_contact", {"quick": True},
-                 lambda: ocp.sample_foot_contact(quick=True), files=[root],
-                 folder=cache_folder)
-    contact = ocp.ContactModel(model, gcp)
+    model, data, contact, body_mass = sample_contact_model(cache_folder)
     reference, _ = cached(
         "sarcoma_full_body_pre_surgery",
         {"mesh_intervals": mesh_intervals, "contact": "quick",
@@ -442,7 +436,7 @@ def full_body_setup(cache_folder=None, mesh_intervals: int = SAMPLE_MESH_INTERVA
                                      mesh_intervals=mesh_intervals),
         files=[root], folder=cache_folder)
     threshold = sarcoma.CONTACT_EVENT_THRESHOLD
-    return SweepSetup(model, data, reference, control.muscles, Model.load(model_path).mass,
+    return SweepSetup(model, data, reference, control.muscles, body_mass,
                       dict(DESIGN_OPTIONS, contact=contact), threshold,
                       functools.partial(_left_outcomes, threshold=threshold),
                       resected=sarcoma.resected_muscles("l"), psoas=sarcoma.psoas_muscle("l"))

@@ -76,13 +76,28 @@ class SweepSetup:
                                 threshold=self.threshold)
 
 
+def sample_contact_model(cache_folder=None):
+    """The sample subject's torque-driven model, gait data, modeled foot contact of both
+    feet (quick GCP stages, cached in ``cache_folder``) and body mass (kg):
+    ``(model, data, contact, body_mass)``, shared by the studies' set-ups."""
+    from . import ocp
+    from .datasets import uf_subject_3
+    from .model import Model
+
+    model_path, data = ocp.load_sample_gait_data()
+    model = ocp.TorqueDrivenModel(model_path, data.load_bodies)
+    gcp = cached("sarcoma_foot_contact", {"quick": True},
+                 lambda: ocp.sample_foot_contact(quick=True), files=[uf_subject_3()],
+                 folder=cache_folder)
+    return model, data, ocp.ContactModel(model, gcp), Model.load(model_path).mass
+
+
 def contact_setup(cache_folder=None, mesh_intervals: int = 20) -> SweepSetup:
     """Chapter 9's main study: the 43 right-leg muscles under 5 synergies
     (:func:`nmsm.sarcoma.whole_leg_actuation`), modeled foot contact (quick GCP stages),
     the pre-surgery tracking at ``mesh_intervals``; cached in ``cache_folder``."""
     from . import ocp, sarcoma
     from .datasets import uf_subject_3
-    from .model import Model
 
     root = uf_subject_3()
     control = cached("sarcoma_whole_leg", dict(n_synergies=5, n_samples=400, max_degree=4,
@@ -90,12 +105,7 @@ def contact_setup(cache_folder=None, mesh_intervals: int = 20) -> SweepSetup:
                      lambda: sarcoma.whole_leg_actuation(n_synergies=5, n_samples=400,
                                                          max_degree=4, mtp_iterations=25),
                      files=[root], folder=cache_folder)
-    model_path, data = ocp.load_sample_gait_data()
-    model = ocp.TorqueDrivenModel(model_path, data.load_bodies)
-    gcp = cached("sarcoma_foot_contact", {"quick": True},
-                 lambda: ocp.sample_foot_contact(quick=True), files=[root],
-                 folder=cache_folder)
-    contact = ocp.ContactModel(model, gcp)
+    model, data, contact, body_mass = sample_contact_model(cache_folder)
 
     def track():
         return ocp.track(model, data, mesh_intervals=int(mesh_intervals), show_progress=False,
@@ -106,7 +116,7 @@ def contact_setup(cache_folder=None, mesh_intervals: int = 20) -> SweepSetup:
     reference = cached("sarcoma_pre_surgery", {"mesh_intervals": int(mesh_intervals),
                                                "contact": "quick"}, track, files=[root],
                        folder=cache_folder)
-    return SweepSetup(model, data, reference, control.muscles, Model.load(model_path).mass,
+    return SweepSetup(model, data, reference, control.muscles, body_mass,
                       dict(DESIGN_OPTIONS, contact=contact), sarcoma.CONTACT_EVENT_THRESHOLD)
 
 
